@@ -1,0 +1,1 @@
+"""The HMD-side client: capture, calibration and undistortion, trackers, streaming."""

@@ -1,0 +1,1 @@
+"""One module per `andon` subcommand; each imports only what that subcommand needs."""
