@@ -1,0 +1,99 @@
+"""`andon demo`: build the embedded demo scene and relight its camera path, both eyes.
+
+For each frame the demo synthesises the captured stereo pair (the room under its own real
+lights, through the materials' illuminance–RGB models and JPEG, as a camera would send it),
+relights it with the float64 reference under the demo's lighting state (the fairy moves),
+and compares it with the ground truth rendered from the exact real illuminance.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+
+def configure(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--out", default="andon-demo", help="output folder (default: %(default)s)")
+    parser.add_argument("--fps", type=float, default=2.0, help="frames per second of the path")
+    parser.add_argument("--scale", type=float, default=1.0, help="resolution factor (0.05–1)")
+    parser.add_argument("--jpeg-quality", type=int, default=90, help="capture JPEG quality")
+    parser.add_argument("--json", action="store_true", help="print a JSON summary")
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+    import numpy as np
+
+    from andon.cli import CommandError
+    from andon.engine.bundle import load_bundle
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+    from andon.engine.reference import ReferenceRelighter, View
+    from andon.progress import Progress
+
+    if not 0.05 <= args.scale <= 1.0:
+        raise CommandError(f"--scale must lie in [0.05, 1], got {args.scale}")
+    if not 0.0 < args.fps <= 60.0:
+        raise CommandError(f"--fps must lie in (0, 60], got {args.fps}")
+    if not 1 <= args.jpeg_quality <= 100:
+        raise CommandError(f"--jpeg-quality must lie in [1, 100], got {args.jpeg_quality}")
+    out = Path(args.out)
+    frames_dir = out / "frames"
+    frames_dir.mkdir(parents=True, exist_ok=True)
+    started = time.monotonic()
+    with Progress("build scene") as bar:
+        scene_path = build_demo(out / "scene", progress=bar.update)
+    bundle = load_bundle(scene_path)
+    scene = bundle.scene
+    path = scene.camera_paths[0]
+    rig = scene.rig(path.rig)
+    ref = ReferenceRelighter(bundle)
+    duration = path.keys[-1].time
+    times = [i / args.fps for i in range(int(duration * args.fps) + 1)]
+    errors = []
+    with Progress("relight", len(times) * len(rig.views)) as bar:
+        for i, t in enumerate(times):
+            state = demo_state(t, version=i)
+            poses = view_poses(rig, path_pose(path, t))
+            views = []
+            for cam, pose in zip(rig.views, poses, strict=True):
+                intr = cam.intrinsics.to_intrinsics().scaled(args.scale)
+                captured = ref.capture(intr, pose)
+                ok, jpeg = cv2.imencode(
+                    ".jpg", captured[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, args.jpeg_quality]
+                )
+                if not ok:
+                    raise CommandError("JPEG encoding failed")
+                (frames_dir / f"{i:03d}_{cam.name}_captured.jpg").write_bytes(jpeg.tobytes())
+                decoded = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)[..., ::-1].copy()
+                views.append(View(decoded, intr, pose))
+            relit = ref.relight(views, state)
+            for cam, view, result in zip(rig.views, views, relit, strict=True):
+                truth = ref.ground_truth(view.intrinsics, view.pose, state)
+                errors.append(float(np.abs(result.codes - truth.codes).mean()))
+                cv2.imwrite(str(frames_dir / f"{i:03d}_{cam.name}_relit.png"), result.image[..., ::-1])
+                bar.advance()
+    summary = {
+        "scene": str(scene_path),
+        "frames": len(times),
+        "views_per_frame": len(rig.views),
+        "resolution": [
+            rig.views[0].intrinsics.to_intrinsics().scaled(args.scale).width,
+            rig.views[0].intrinsics.to_intrinsics().scaled(args.scale).height,
+        ],
+        "renderer": "reference-float64",
+        "mean_abs_error_vs_truth": float(np.mean(errors)),
+        "max_view_mean_abs_error_vs_truth": float(np.max(errors)),
+        "seconds": round(time.monotonic() - started, 2),
+        "output": str(frames_dir),
+    }
+    if args.json:
+        print(json.dumps(summary, indent=2))
+    else:
+        print(f"relit {summary['frames']} stereo frames of {scene.name!r} into {frames_dir}")
+        print(
+            f"mean |relit − ground truth| = {summary['mean_abs_error_vs_truth']:.2f} code values "
+            f"(JPEG q{args.jpeg_quality} and 8-bit capture), {summary['seconds']} s"
+        )
+    return 0
