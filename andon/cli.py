@@ -37,7 +37,7 @@ def _parser_for(name: str | None) -> tuple[argparse.ArgumentParser, object | Non
         p = sub.add_parser(cmd, help=help_text, description=help_text)
         if cmd == name:
             module = importlib.import_module(f"andon.commands.{mod_name}")
-            module.configure(p)  # type: ignore[attr-defined]
+            module.configure(p)
     return parser, module
 
 

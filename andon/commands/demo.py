@@ -66,13 +66,18 @@ def run(args: argparse.Namespace) -> int:
                 if not ok:
                     raise CommandError("JPEG encoding failed")
                 (frames_dir / f"{i:03d}_{cam.name}_captured.jpg").write_bytes(jpeg.tobytes())
-                decoded = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)[..., ::-1].copy()
-                views.append(View(decoded, intr, pose))
+                decoded = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
+                if decoded is None:
+                    raise CommandError("JPEG decoding failed")
+                rgb = np.ascontiguousarray(decoded[..., ::-1], dtype=np.uint8)
+                views.append(View(rgb, intr, pose))
             relit = ref.relight(views, state)
             for cam, view, result in zip(rig.views, views, relit, strict=True):
                 truth = ref.ground_truth(view.intrinsics, view.pose, state)
                 errors.append(float(np.abs(result.codes - truth.codes).mean()))
-                cv2.imwrite(str(frames_dir / f"{i:03d}_{cam.name}_relit.png"), result.image[..., ::-1])
+                cv2.imwrite(
+                    str(frames_dir / f"{i:03d}_{cam.name}_relit.png"), result.image[..., ::-1]
+                )
                 bar.advance()
     summary = {
         "scene": str(scene_path),

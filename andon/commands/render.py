@@ -21,6 +21,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     import cv2
+    import numpy as np
 
     from andon.cli import CommandError
     from andon.engine.bundle import load_bundle
@@ -52,18 +53,22 @@ def run(args: argparse.Namespace) -> int:
                 f"{args.capture}: expected {intr.width}x{intr.height}, "
                 f"got {img.shape[1]}x{img.shape[0]}"
             )
-        captured = img[..., ::-1].copy()
+        captured = np.ascontiguousarray(img[..., ::-1], dtype=np.uint8)
     else:
         captured = ref.capture(intr, pose)
     result = ref.relight_view(View(captured, intr, pose), state)
     if not cv2.imwrite(args.out, result.image[..., ::-1]):
         raise CommandError(f"{args.out}: cannot write the image")
     if args.json:
-        print(json.dumps({
-            "out": args.out,
-            "width": intr.width,
-            "height": intr.height,
-            "state_version": state.version,
-            "seconds": round(time.monotonic() - started, 3),
-        }))
+        print(
+            json.dumps(
+                {
+                    "out": args.out,
+                    "width": intr.width,
+                    "height": intr.height,
+                    "state_version": state.version,
+                    "seconds": round(time.monotonic() - started, 3),
+                }
+            )
+        )
     return 0

@@ -63,12 +63,20 @@ LANTERN_LUMINANCE = 250.0  # cd/m² of its paper sides and top
 Mesh = tuple[NDArray[np.float64], NDArray[np.int64]]
 
 
-def _quad(a: tuple[float, ...], b: tuple[float, ...], c: tuple[float, ...], d: tuple[float, ...]) -> Mesh:
+def _quad(
+    a: tuple[float, ...], b: tuple[float, ...], c: tuple[float, ...], d: tuple[float, ...]
+) -> Mesh:
     """Quad a-b-c-d (counter-clockwise seen from its front) as two triangles."""
     return np.array([a, b, c, d], dtype=np.float64), np.array([[0, 1, 2], [0, 2, 3]])
 
 
-def _box(lo: tuple[float, float, float], hi: tuple[float, float, float], *, top: bool = True, bottom: bool = True) -> Mesh:
+def _box(
+    lo: tuple[float, float, float],
+    hi: tuple[float, float, float],
+    *,
+    top: bool = True,
+    bottom: bool = True,
+) -> Mesh:
     """Axis-aligned box with outward faces."""
     x0, y0, z0 = lo
     x1, y1, z1 = hi
@@ -101,9 +109,17 @@ def _room_parts() -> dict[str, Mesh]:
     # tatami: six mats (0.9 × 1.8 m and 1.8 × 0.9 m) so the floor has seams worth meshing
     mats = []
     for i in range(4):
-        mats.append(_quad((i * 0.9, 0, 0), ((i + 1) * 0.9, 0, 0), ((i + 1) * 0.9, 1.8, 0), (i * 0.9, 1.8, 0)))
+        mats.append(
+            _quad(
+                (i * 0.9, 0, 0), ((i + 1) * 0.9, 0, 0), ((i + 1) * 0.9, 1.8, 0), (i * 0.9, 1.8, 0)
+            )
+        )
     for i in range(2):
-        mats.append(_quad((i * 1.8, 1.8, 0), ((i + 1) * 1.8, 1.8, 0), ((i + 1) * 1.8, Y, 0), (i * 1.8, Y, 0)))
+        mats.append(
+            _quad(
+                (i * 1.8, 1.8, 0), ((i + 1) * 1.8, 1.8, 0), ((i + 1) * 1.8, Y, 0), (i * 1.8, Y, 0)
+            )
+        )
     parts["tatami"] = _merge(mats)
     parts["plaster"] = _merge(
         [
@@ -118,7 +134,11 @@ def _room_parts() -> dict[str, Mesh]:
     bars = []
     for k in range(9):
         x = k * X / 8
-        bars.append(_box((max(x - 0.015, 0), Y - 0.02, 0), (min(x + 0.015, X), Y, Z), bottom=False, top=False))
+        bars.append(
+            _box(
+                (max(x - 0.015, 0), Y - 0.02, 0), (min(x + 0.015, X), Y, Z), bottom=False, top=False
+            )
+        )
     for k in range(1, 8):
         z = k * Z / 8
         bars.append(_box((0, Y - 0.02, z - 0.012), (X, Y, z + 0.012)))
@@ -136,9 +156,13 @@ def _response(reflectance: tuple[float, float, float]) -> RgbResponse:
     """A gamma camera seeing a diffuse surface: c = 255·(ρ·E/WHITE_LUX)^(1/γ)."""
 
     def channel(rho: float) -> PowerResponse:
-        return PowerResponse(scale=255.0 * (rho / WHITE_LUX) ** (1 / GAMMA), exponent=1 / GAMMA, offset=0.0)
+        return PowerResponse(
+            scale=255.0 * (rho / WHITE_LUX) ** (1 / GAMMA), exponent=1 / GAMMA, offset=0.0
+        )
 
-    return RgbResponse(r=channel(reflectance[0]), g=channel(reflectance[1]), b=channel(reflectance[2]))
+    return RgbResponse(
+        r=channel(reflectance[0]), g=channel(reflectance[1]), b=channel(reflectance[2])
+    )
 
 
 def _shoji_response() -> RgbResponse:
@@ -166,7 +190,11 @@ def _materials() -> tuple[Material, ...]:
         mat("washi", (0.85, 0.82, 0.7)),
         mat("lacquer", (0.6, 0.08, 0.06)),
         mat("emitter", (0.95, 0.95, 0.9)),
-        Material(id="background", response=RgbResponse(r=background, g=background, b=background), reflectance=(0.3, 0.3, 0.3)),
+        Material(
+            id="background",
+            response=RgbResponse(r=background, g=background, b=background),
+            reflectance=(0.3, 0.3, 0.3),
+        ),
     )
 
 
@@ -213,7 +241,9 @@ def _path() -> CameraPath:
     for i, t in enumerate(np.linspace(0.0, 4.0, 5)):
         x = 1.2 + 0.3 * i
         pose = look_at((x, 0.3, 1.45 + 0.03 * math.sin(t)), (1.3 + 0.15 * i, 2.0, 0.75))
-        keys.append(PathKey(time=float(t), position=tuple(pose.position), quaternion=tuple(pose.quaternion)))
+        keys.append(
+            PathKey(time=float(t), position=tuple(pose.position), quaternion=tuple(pose.quaternion))
+        )
     return CameraPath(name="walk", rig="hmd", keys=tuple(keys))
 
 
@@ -266,13 +296,15 @@ def demo_state(time: float = 0.0, version: int = 0) -> LightingState:
     )
 
 
-def _lantern_samples(n_per_side: int) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+def _lantern_samples(
+    n_per_side: int,
+) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """Stratified points, outward normals and areas on the lantern's paper sides and top."""
     (bx, by), (sx, sy, sz) = LANTERN_BASE, LANTERN_SIZE
     pts, nrm, area = [], [], []
     g = (np.arange(n_per_side) + 0.5) / n_per_side
-    uu, vv = np.meshgrid(g, g)
-    uu, vv = uu.ravel(), vv.ravel()
+    grid_u, grid_v = np.meshgrid(g, g)
+    uu, vv = grid_u.ravel(), grid_v.ravel()
     z0 = 0.12  # the paper starts above the lantern's feet
     h = sz - z0
     sides = [
@@ -323,7 +355,13 @@ def bake_lantern_direct(
         w = v / d[:, None]
         cos_r = np.einsum("ij,ij->i", n, w)
         cos_e = -(w @ sn[i])
-        contrib = LANTERN_LUMINANCE * sa[i] * np.maximum(cos_r, 0) * np.maximum(cos_e, 0) / np.maximum(d2, min_d2)
+        contrib = (
+            LANTERN_LUMINANCE
+            * sa[i]
+            * np.maximum(cos_r, 0)
+            * np.maximum(cos_e, 0)
+            / np.maximum(d2, min_d2)
+        )
         live = np.flatnonzero(contrib > 0)
         if len(live):
             hits = caster.first_hits(p[live], w[live])

@@ -7,6 +7,7 @@ DESIGN.md §3: metres, world frame right-handed with Z up, lux, candela, degrees
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from pathlib import Path, PurePosixPath
@@ -147,7 +148,7 @@ class BakedLight(StrictModel):
         if (self.lightmap is None) == (not self.keyframes):
             raise ValueError("give exactly one of `lightmap` or `keyframes`")
         times = [k.time for k in self.keyframes]
-        if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+        if any(b <= a for a, b in itertools.pairwise(times)):
             raise ValueError(f"keyframe times must increase, got {times}")
         return self
 
@@ -201,7 +202,7 @@ class CameraPath(StrictModel):
     @model_validator(mode="after")
     def _increasing(self) -> CameraPath:
         times = [k.time for k in self.keys]
-        if any(b <= a for a, b in zip(times, times[1:], strict=False)):
+        if any(b <= a for a, b in itertools.pairwise(times)):
             raise ValueError(f"path key times must increase, got {times}")
         return self
 
@@ -216,7 +217,7 @@ class RealLighting(StrictModel):
 class Scene(StrictModel):
     """A whole scene; see docs/scene-format.md."""
 
-    format: Literal["andon.scene/1"] = SCENE_FORMAT
+    format: Literal["andon.scene/1"] = "andon.scene/1"
     name: str = Field(min_length=1, max_length=200)
     materials: tuple[Material, ...] = Field(min_length=1)
     surface: tuple[SurfacePart, ...] = Field(min_length=1)

@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Prepare this machine for andon: Mesa's EGL for headless OpenGL when it is missing
+# (Debian packages, needs root), then a virtual environment in .venv holding andon and its
+# test tools. Safe to run again: it only does what is missing.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+apt_missing=()
+for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2; do
+    dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || apt_missing+=("$pkg")
+done
+python=${PYTHON:-python3}
+if ! "$python" -c 'import sys, venv, ensurepip; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
+    apt_missing+=(python3 python3-venv python3-dev)
+fi
+if [ ${#apt_missing[@]} -gt 0 ]; then
+    if [ "$(id -u)" -ne 0 ]; then
+        echo "setup: missing Debian packages ${apt_missing[*]}; run as root or install them" >&2
+        exit 1
+    fi
+    echo "setup: installing ${apt_missing[*]}" >&2
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq
+    apt-get install -y -qq --no-install-recommends "${apt_missing[@]}" >/dev/null
+fi
+
+stamp=.venv/.andon-installed
+want=$(sha256sum pyproject.toml | cut -d' ' -f1)
+if [ ! -x .venv/bin/python ] || [ "$(cat "$stamp" 2>/dev/null)" != "$want" ]; then
+    echo "setup: creating .venv and installing andon with its test tools" >&2
+    "$python" -m venv .venv
+    .venv/bin/python -m pip install -q --upgrade pip
+    .venv/bin/python -m pip install -q -e '.[test]'
+    echo "$want" > "$stamp"
+fi
