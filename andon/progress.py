@@ -13,8 +13,13 @@ class Progress:
     """`with Progress("render", total) as bar: bar.advance()`; `update(fraction)` for work
     measured in fractions."""
 
-    def __init__(self, label: str, total: float = 1.0, stream: TextIO | None = None,
-                 enabled: bool | None = None) -> None:
+    def __init__(
+        self,
+        label: str,
+        total: float = 1.0,
+        stream: TextIO | None = None,
+        enabled: bool | None = None,
+    ) -> None:
         self.label = label
         self.total = max(float(total), 1e-12)
         self.done = 0.0
@@ -28,8 +33,12 @@ class Progress:
         self._draw(force=True)
         return self
 
-    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
-                 tb: TracebackType | None) -> None:
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
         if exc_type is None:
             self.done = self.total
         self._draw(force=True)

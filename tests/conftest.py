@@ -28,25 +28,51 @@ def linear_material(mid: str, gain: float = 1.0, offset: float = 0.0) -> dict[st
     return {"id": mid, "response": {"r": ch, "g": ch, "b": ch}}
 
 
-def plane(size: float, z: float = 0.0, centre: tuple[float, float] = (0.0, 0.0)) -> tuple[np.ndarray, np.ndarray]:
+def plane(
+    size: float, z: float = 0.0, centre: tuple[float, float] = (0.0, 0.0)
+) -> tuple[np.ndarray, np.ndarray]:
     """A square at height z facing +Z."""
     cx, cy = centre
     h = size / 2
-    v = np.array([[cx - h, cy - h, z], [cx + h, cy - h, z], [cx + h, cy + h, z], [cx - h, cy + h, z]])
+    v = np.array(
+        [[cx - h, cy - h, z], [cx + h, cy - h, z], [cx + h, cy + h, z], [cx - h, cy + h, z]]
+    )
     return v, np.array([[0, 1, 2], [0, 2, 3]])
 
 
-def box(lo: tuple[float, float, float], hi: tuple[float, float, float]) -> tuple[np.ndarray, np.ndarray]:
+def box(
+    lo: tuple[float, float, float], hi: tuple[float, float, float]
+) -> tuple[np.ndarray, np.ndarray]:
     """An axis-aligned box with outward faces."""
     x0, y0, z0 = lo
     x1, y1, z1 = hi
     v = np.array(
-        [[x0, y0, z0], [x1, y0, z0], [x1, y1, z0], [x0, y1, z0],
-         [x0, y0, z1], [x1, y0, z1], [x1, y1, z1], [x0, y1, z1]]
+        [
+            [x0, y0, z0],
+            [x1, y0, z0],
+            [x1, y1, z0],
+            [x0, y1, z0],
+            [x0, y0, z1],
+            [x1, y0, z1],
+            [x1, y1, z1],
+            [x0, y1, z1],
+        ]
     )
     f = np.array(
-        [[0, 2, 1], [0, 3, 2], [4, 5, 6], [4, 6, 7], [0, 1, 5], [0, 5, 4],
-         [2, 3, 7], [2, 7, 6], [1, 2, 6], [1, 6, 5], [3, 0, 4], [3, 4, 7]]
+        [
+            [0, 2, 1],
+            [0, 3, 2],
+            [4, 5, 6],
+            [4, 6, 7],
+            [0, 1, 5],
+            [0, 5, 4],
+            [2, 3, 7],
+            [2, 7, 6],
+            [1, 2, 6],
+            [1, 6, 5],
+            [3, 0, 4],
+            [3, 4, 7],
+        ]
     )
     return v, f
 
@@ -77,9 +103,7 @@ def make_bundle(tmp_path: Path) -> BundleMaker:
             "default_material": "bg",
         }
         if cg:
-            doc["cg_objects"] = [
-                {"id": Path(n).stem, "mesh": n, "material": "m"} for n in cg
-            ]
+            doc["cg_objects"] = [{"id": Path(n).stem, "mesh": n, "material": "m"} for n in cg]
         doc.update(fields)
         (root / "scene.json").write_text(json.dumps(doc))
         return root / "scene.json"

@@ -90,9 +90,23 @@ def test_reference_renders_the_camera_path_with_every_light_kind(demo: SceneBund
 def test_andon_demo_command_writes_frames_and_reports_json(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[1]
     result = subprocess.run(
-        [sys.executable, "-m", "andon", "demo", "--out", str(tmp_path / "out"),
-         "--scale", "0.1", "--fps", "0.5", "--json"],
-        cwd=root, capture_output=True, text=True, timeout=600,
+        [
+            sys.executable,
+            "-m",
+            "andon",
+            "demo",
+            "--out",
+            str(tmp_path / "out"),
+            "--scale",
+            "0.1",
+            "--fps",
+            "0.5",
+            "--json",
+        ],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
     )
     assert result.returncode == 0, result.stderr
     summary = json.loads(result.stdout)
@@ -108,7 +122,10 @@ def test_andon_demo_rejects_bad_arguments(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[1]
     result = subprocess.run(
         [sys.executable, "-m", "andon", "demo", "--out", str(tmp_path), "--scale", "3"],
-        cwd=root, capture_output=True, text=True, timeout=60,
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=60,
     )
     assert result.returncode == 2
     assert "--scale must lie in [0.05, 1], got 3.0" in result.stderr

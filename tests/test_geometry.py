@@ -91,7 +91,11 @@ def test_quaternion_matrix_round_trip_including_half_turns() -> None:
     rng = np.random.default_rng(3)
     rotations = [_random_rotation(rng) for _ in range(200)]
     # 180° turns about each axis: the trace form of the conversion would divide by ~0 here
-    rotations += [np.diag([1.0, -1.0, -1.0]), np.diag([-1.0, 1.0, -1.0]), np.diag([-1.0, -1.0, 1.0])]
+    rotations += [
+        np.diag([1.0, -1.0, -1.0]),
+        np.diag([-1.0, 1.0, -1.0]),
+        np.diag([-1.0, -1.0, 1.0]),
+    ]
     for r in rotations:
         q = matrix_to_quaternion(r)
         assert np.linalg.norm(q) == pytest.approx(1.0, abs=1e-12)

@@ -32,13 +32,15 @@ def test_light_on_the_surface_and_inside_its_radius_is_bounded_by_i_over_r2(
         p = world_points(out, DOWN)
         v = np.array([0, 0, z]) - p
         d2 = (v * v).sum(-1)
-        expected = 5.0 * np.maximum(v[..., 2], 0) / np.sqrt(np.maximum(d2, 1e-300)) / np.maximum(d2, 1e-4)
+        expected = (
+            5.0 * np.maximum(v[..., 2], 0) / np.sqrt(np.maximum(d2, 1e-300)) / np.maximum(d2, 1e-4)
+        )
         far = d2 > 1e-6  # away from the singular point the closed form is well defined
         np.testing.assert_allclose(out.delta_e[far][:, 0], expected[far], rtol=1e-9, atol=1e-9)
 
 
 def test_light_radius_has_a_floor_so_one_over_d2_is_bounded() -> None:
-    with pytest.raises(ValueError, match="greater than or equal to 0.0001"):
+    with pytest.raises(ValueError, match=r"greater than or equal to 0\.0001"):
         PointLight(id="p", position=(0, 0, 1), radius=0.0)
     assert MIN_LIGHT_RADIUS == 1e-4
 
@@ -68,7 +70,9 @@ def test_back_facing_surfaces_get_no_light(make_bundle: BundleMaker) -> None:
     # the floor faces down (flipped winding), lit from above: no light
     v, f = plane(6.0)
     scene = make_bundle({"floor.ply": (v, f[:, ::-1])})
-    out = render(scene, LightingState(lights=(PointLight(id="p", position=(0, 0, 1), intensity=100.0),)))
+    out = render(
+        scene, LightingState(lights=(PointLight(id="p", position=(0, 0, 1), intensity=100.0),))
+    )
     assert_sane(out)
     assert np.all(out.delta_e == 0.0)
 
@@ -84,7 +88,9 @@ def test_degenerate_triangles_are_dropped_and_reported(make_bundle: BundleMaker)
     assert bundle.surface.n_faces == 2
     assert "dropped 2 degenerate triangle(s): 2, 3" in bundle.report[0]
     assert np.all(np.isfinite(bundle.surface.face_normals()))
-    out = render(scene, LightingState(lights=(PointLight(id="p", position=(0, 0, 1), intensity=9.0),)))
+    out = render(
+        scene, LightingState(lights=(PointLight(id="p", position=(0, 0, 1), intensity=9.0),))
+    )
     assert_sane(out)
 
 
@@ -120,15 +126,29 @@ def test_intensities_from_a_micro_candela_to_a_giga_candela(
 
 
 @pytest.mark.parametrize("scale", [0.01, 1.0, 100.0])
-def test_shadows_without_acne_or_leaks_from_1_cm_to_100_m(make_bundle: BundleMaker, scale: float) -> None:
+def test_shadows_without_acne_or_leaks_from_1_cm_to_100_m(
+    make_bundle: BundleMaker, scale: float
+) -> None:
     s = scale
     scene = make_bundle(
-        {"floor.ply": (plane(6.0)[0] * s, plane(6.0)[1]), "block.ply": (box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))[0] * s, box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))[1])},
+        {
+            "floor.ply": (plane(6.0)[0] * s, plane(6.0)[1]),
+            "block.ply": (
+                box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))[0] * s,
+                box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))[1],
+            ),
+        },
         folder=f"scale{scale}",
     )
     lp = np.array([0.0, 0.0, 1.5]) * s
     cam = look_at(np.array([0.0, 0.0, 3.0]) * s, [0.0, 0.0, 0.0], up=[0, 1, 0])
-    out = render(scene, LightingState(lights=(PointLight(id="p", position=tuple(lp), intensity=80.0 * s * s, radius=1e-4),)), pose=cam)
+    out = render(
+        scene,
+        LightingState(
+            lights=(PointLight(id="p", position=tuple(lp), intensity=80.0 * s * s, radius=1e-4),)
+        ),
+        pose=cam,
+    )
     assert_sane(out)
     p = world_points(out, cam) / s
     floor = (out.gbuffer.layer == LAYER_SURFACE) & (np.abs(p[..., 2]) < 1e-9)
@@ -141,7 +161,9 @@ def test_shadows_without_acne_or_leaks_from_1_cm_to_100_m(make_bundle: BundleMak
     np.testing.assert_allclose(out.delta_e[lit][:, 0], expected, rtol=1e-9)  # no acne
 
 
-def test_scene_10_km_from_origin_relights_like_the_same_scene_at_origin(make_bundle: BundleMaker) -> None:
+def test_scene_10_km_from_origin_relights_like_the_same_scene_at_origin(
+    make_bundle: BundleMaker,
+) -> None:
     offset = np.array([10_000.0, -10_000.0, 0.0])
     v, f = plane(6.0)
     bv, bf = box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))
@@ -150,8 +172,16 @@ def test_scene_10_km_from_origin_relights_like_the_same_scene_at_origin(make_bun
     light = np.array([0.3, 0.1, 1.5])
     cam = look_at([0.5, -2.0, 2.0], [0.0, 0.0, 0.0])
     cam_far = Pose.from_values(cam.position + offset, cam.quaternion)
-    a = render(near, LightingState(lights=(PointLight(id="p", position=tuple(light), intensity=50.0),)), pose=cam)
-    b = render(far, LightingState(lights=(PointLight(id="p", position=tuple(light + offset), intensity=50.0),)), pose=cam_far)
+    a = render(
+        near,
+        LightingState(lights=(PointLight(id="p", position=tuple(light), intensity=50.0),)),
+        pose=cam,
+    )
+    b = render(
+        far,
+        LightingState(lights=(PointLight(id="p", position=tuple(light + offset), intensity=50.0),)),
+        pose=cam_far,
+    )
     assert_sane(b)
     assert np.array_equal(a.gbuffer.layer, b.gbuffer.layer)
     # float64 far from the origin still resolves the relative geometry to ~1e-12 m · 1e4

@@ -56,10 +56,14 @@ def point_light_on_plane(p: np.ndarray, light: np.ndarray, intensity: float) -> 
     return intensity * v[..., 2] / d**3
 
 
-def test_point_light_on_plane_matches_cosine_law_and_inverse_square(make_bundle: BundleMaker) -> None:
+def test_point_light_on_plane_matches_cosine_law_and_inverse_square(
+    make_bundle: BundleMaker,
+) -> None:
     scene = make_bundle({"floor.ply": plane(6.0)})
     light = np.array([0.3, -0.2, 1.0])
-    state = LightingState(lights=(PointLight(id="p", position=tuple(light), intensity=100.0, radius=1e-3),))
+    state = LightingState(
+        lights=(PointLight(id="p", position=tuple(light), intensity=100.0, radius=1e-3),)
+    )
     out = render(scene, state)
     floor = out.gbuffer.layer == LAYER_SURFACE
     assert floor.all()
@@ -81,15 +85,24 @@ def test_spot_cone_edge_follows_smoothstep_and_is_zero_outside(make_bundle: Bund
     scene = make_bundle({"floor.ply": plane(6.0)})
     lp = np.array([0.0, 0.0, 1.0])
     spot = SpotLight(
-        id="s", position=tuple(lp), direction=(0, 0, -1), intensity=200.0,
-        inner_angle=15.0, outer_angle=25.0, radius=1e-3,
+        id="s",
+        position=tuple(lp),
+        direction=(0, 0, -1),
+        intensity=200.0,
+        inner_angle=15.0,
+        outer_angle=25.0,
+        radius=1e-3,
     )
     out = render(scene, LightingState(lights=(spot,)))
     p = world_points(out, DOWN)
     v = p - lp
     angle = np.degrees(np.arccos(-v[..., 2] / np.linalg.norm(v, axis=-1)))
-    x = np.clip((np.cos(np.radians(angle)) - math.cos(math.radians(25))) /
-                (math.cos(math.radians(15)) - math.cos(math.radians(25))), 0, 1)
+    x = np.clip(
+        (np.cos(np.radians(angle)) - math.cos(math.radians(25)))
+        / (math.cos(math.radians(15)) - math.cos(math.radians(25))),
+        0,
+        1,
+    )
     expected = point_light_on_plane(p, lp, 200.0) * x * x * (3 - 2 * x)
     np.testing.assert_allclose(out.delta_e[..., 0], expected, rtol=1e-9, atol=1e-12)
     assert np.all(out.delta_e[angle > 25.0] == 0.0)
@@ -109,8 +122,13 @@ def test_emitter_shell_is_lit_from_inside_and_room_gets_transparency_times_i(
     )
     centre = np.array([0.0, 0.0, 1.0])
     emitter = Emitter(
-        id="fairy", position=tuple(centre), intensity=40.0, radius=0.01, transparency=0.25,
-        shell_radius=0.3, shell_material="emitter",
+        id="fairy",
+        position=tuple(centre),
+        intensity=40.0,
+        radius=0.01,
+        transparency=0.25,
+        shell_radius=0.3,
+        shell_material="emitter",
     )
     state = LightingState(lights=(emitter,), glare=Glare(strength=0.0))
     out = render(scene, state)
@@ -133,7 +151,12 @@ def test_shadow_of_an_occluder_is_exactly_its_projection(make_bundle: BundleMake
     occluder = box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))
     scene = make_bundle({"floor.ply": plane(6.0), "block.ply": occluder})
     lp = np.array([0.0, 0.0, 1.5])
-    out = render(scene, LightingState(lights=(PointLight(id="p", position=tuple(lp), intensity=80.0, radius=1e-3),)))
+    out = render(
+        scene,
+        LightingState(
+            lights=(PointLight(id="p", position=tuple(lp), intensity=80.0, radius=1e-3),)
+        ),
+    )
     floor = out.gbuffer.layer == LAYER_SURFACE
     p = world_points(out, DOWN)
     # the block's top face (z = 0.6, nearest the light) projected from the light onto z = 0
@@ -146,7 +169,9 @@ def test_shadow_of_an_occluder_is_exactly_its_projection(make_bundle: BundleMake
     lit = on_floor & ((np.abs(p[..., 0]) > half + 1e-6) | (np.abs(p[..., 1]) > half + 1e-6))
     assert umbra.sum() > 0 and lit.sum() > 100
     assert np.all(out.delta_e[umbra] == 0.0)
-    np.testing.assert_allclose(out.delta_e[lit][:, 0], point_light_on_plane(p[lit], lp, 80.0), rtol=1e-9)
+    np.testing.assert_allclose(
+        out.delta_e[lit][:, 0], point_light_on_plane(p[lit], lp, 80.0), rtol=1e-9
+    )
     # with shadows off the same pixels are lit
     no_shadow = PointLight(id="p", position=tuple(lp), intensity=80.0, radius=1e-3, shadows=False)
     out2 = render(scene, LightingState(lights=(no_shadow,)))
@@ -154,7 +179,10 @@ def test_shadow_of_an_occluder_is_exactly_its_projection(make_bundle: BundleMake
 
 
 def test_tone_and_response_convert_through_the_illuminance_domain(make_bundle: BundleMaker) -> None:
-    mats = [linear_material("m", gain=0.5, offset=10.0), linear_material("bg", gain=2.0, offset=0.0)]
+    mats = [
+        linear_material("m", gain=0.5, offset=10.0),
+        linear_material("bg", gain=2.0, offset=0.0),
+    ]
     scene = make_bundle({"floor.ply": plane(2.0)}, materials=mats)
     light = PointLight(id="p", position=(0, 0, 1), intensity=30.0, radius=1e-3)
     captured = np.full((INTR.height, INTR.width, 3), 60, np.uint8)
@@ -176,8 +204,10 @@ def test_cg_objects_hidden_by_real_surfaces_and_cast_shadows(make_bundle: Bundle
     # a CG block under a real table top: seen from above it is hidden; it shadows the floor
     scene = make_bundle(
         {"floor.ply": plane(6.0), "tabletop.ply": plane(0.6, z=1.0, centre=(0.8, 0.0))},
-        cg={"hidden.ply": box((0.7, -0.1, 0.2), (0.9, 0.1, 0.4)),
-            "shown.ply": box((-0.9, -0.1, 0.2), (-0.7, 0.1, 0.4))},
+        cg={
+            "hidden.ply": box((0.7, -0.1, 0.2), (0.9, 0.1, 0.4)),
+            "shown.ply": box((-0.9, -0.1, 0.2), (-0.7, 0.1, 0.4)),
+        },
         cg_real_illuminance=(40.0, 40.0, 40.0),
     )
     light = PointLight(id="p", position=(-0.8, 0.0, 2.0), intensity=50.0, radius=1e-3)
@@ -200,13 +230,17 @@ def test_cg_objects_hidden_by_real_surfaces_and_cast_shadows(make_bundle: Bundle
     out2 = render(scene, LightingState(lights=(light,)), pose=oblique)
     p2 = world_points(out2, oblique)
     floor2 = (out2.gbuffer.layer == LAYER_SURFACE) & (np.abs(p2[..., 2]) < 1e-9)
-    shadow2 = floor2 & (np.abs(p2[..., 0] + 0.8) < 0.125 - 1e-3) & (np.abs(p2[..., 1]) < 0.125 - 1e-3)
+    shadow2 = (
+        floor2 & (np.abs(p2[..., 0] + 0.8) < 0.125 - 1e-3) & (np.abs(p2[..., 1]) < 0.125 - 1e-3)
+    )
     assert shadow2.sum() > 3
     assert np.all(out2.delta_e[shadow2] == 0.0)
     del shadow
 
 
-def test_baked_lightmap_scaled_coloured_and_keyframes_blended(make_bundle: BundleMaker, tmp_path: Path) -> None:
+def test_baked_lightmap_scaled_coloured_and_keyframes_blended(
+    make_bundle: BundleMaker, tmp_path: Path
+) -> None:
     v, f = plane(4.0)
     uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
     root = tmp_path / "bundle"
@@ -221,18 +255,29 @@ def test_baked_lightmap_scaled_coloured_and_keyframes_blended(make_bundle: Bundl
         {"floor.ply": (v, f)},
         lightmap_uv="uv.npy",
         baked_lights=[
-            {"id": "anim", "keyframes": [{"time": 0.0, "lightmap": "a.npy"}, {"time": 2.0, "lightmap": "b.npy"}]},
+            {
+                "id": "anim",
+                "keyframes": [
+                    {"time": 0.0, "lightmap": "a.npy"},
+                    {"time": 2.0, "lightmap": "b.npy"},
+                ],
+            },
             {"id": "ramp", "lightmap": "ramp.npy"},
         ],
     )
     state = LightingState(
         time=0.5,
-        baked={"anim": BakedLightState(scale=2.0, color=(1.0, 0.5, 0.0)), "ramp": BakedLightState(scale=0.0)},
+        baked={
+            "anim": BakedLightState(scale=2.0, color=(1.0, 0.5, 0.0)),
+            "ramp": BakedLightState(scale=0.0),
+        },
     )
     out = render(scene, state)
     floor = out.gbuffer.layer == LAYER_SURFACE
     # at t = 0.5: 0.75·20 + 0.25·60 = 30 lux, × scale 2 × colour
-    np.testing.assert_allclose(out.delta_e[floor], np.broadcast_to([60.0, 30.0, 0.0], (floor.sum(), 3)), rtol=1e-12)
+    np.testing.assert_allclose(
+        out.delta_e[floor], np.broadcast_to([60.0, 30.0, 0.0], (floor.sum(), 3)), rtol=1e-12
+    )
     ramp_only = LightingState(baked={"anim": BakedLightState(scale=0.0)})
     out = render(scene, ramp_only)
     p = world_points(out, DOWN)[floor]
@@ -310,3 +355,45 @@ def test_relight_both_eyes_against_one_state(make_bundle: BundleMaker) -> None:
     pa = a.gbuffer.position + left.position
     pb = b.gbuffer.position + right.position
     np.testing.assert_allclose(pb - pa, np.broadcast_to([0.064, 0, 0], pa.shape), atol=1e-12)
+
+
+def test_ies_light_follows_its_photometric_distribution(
+    make_bundle: BundleMaker, shared_data: Path
+) -> None:
+    import shutil
+
+    from andon.engine.geometry import photometric_frame
+    from andon.engine.photometry import load_ies
+
+    scene = make_bundle({"floor.ply": plane(8.0)})
+    # a bilateral (0–180°) file, so ψ matters, tilted and rolled off the vertical
+    src = shared_data / "ies" / "luxcore_ASA_15M_R2.ies"
+    shutil.copy(src, scene.parent / "asa.ies")
+    phot = load_ies(src)
+    lp = np.array([0.2, -0.3, 1.2])
+    axis = np.array([0.3, 0.2, -1.0])
+    absolute = PointLight(
+        id="ies",
+        position=tuple(lp),
+        direction=tuple(axis),
+        roll=25.0,
+        intensity=None,
+        ies="asa.ies",
+        radius=1e-3,
+    )
+    out = render(scene, LightingState(lights=(absolute,)))
+    p = world_points(out, DOWN)
+    d = (p - lp) / np.linalg.norm(p - lp, axis=-1, keepdims=True)
+    local = d @ photometric_frame(axis / np.linalg.norm(axis), 25.0)
+    theta = np.arccos(np.clip(local[..., 2], -1, 1))
+    psi = np.arctan2(local[..., 1], local[..., 0])
+    i = phot.intensity(theta, psi)
+    expected = i * -d[..., 2] / np.sum((p - lp) ** 2, axis=-1)
+    np.testing.assert_allclose(out.delta_e[..., 0], expected, rtol=1e-9, atol=1e-12)
+    assert expected.max() > 1.0
+    # a number for intensity rescales the distribution to that peak
+    scaled = absolute.model_copy(update={"intensity": 500.0})
+    out2 = render(scene, LightingState(lights=(scaled,)))
+    np.testing.assert_allclose(
+        out2.delta_e, out.delta_e * (500.0 / phot.max_candela), rtol=1e-9, atol=1e-12
+    )

@@ -37,12 +37,30 @@ def test_minimal_scene_round_trips_through_json() -> None:
     ("fields", "message"),
     [
         ({"default_material": "nope"}, "default_material: unknown material id 'nope'"),
-        ({"surface": [{"mesh": "room.ply", "material": "stone"}]}, "surface[0].material: unknown material id 'stone'"),
-        ({"surface": [{"mesh": "../outside.ply", "material": "wall"}]}, "path escapes the scene folder"),
+        (
+            {"surface": [{"mesh": "room.ply", "material": "stone"}]},
+            "surface[0].material: unknown material id 'stone'",
+        ),
+        (
+            {"surface": [{"mesh": "../outside.ply", "material": "wall"}]},
+            "path escapes the scene folder",
+        ),
         ({"surface": [{"mesh": "/etc/passwd", "material": "wall"}]}, "expected a path relative"),
         ({"surface": []}, "surface: Tuple should have at least 1 item"),
-        ({"cg_real_illuminance": [1.0, -2.0, 3.0]}, "cg_real_illuminance[1]: Input should be greater than or equal to 0 (got -2.0)"),
-        ({"materials": [linear_material("wall"), linear_material("wall"), linear_material("bg")]}, "materials[1]: duplicate id 'wall'"),
+        (
+            {"cg_real_illuminance": [1.0, -2.0, 3.0]},
+            "cg_real_illuminance[1]: Input should be greater than or equal to 0 (got -2.0)",
+        ),
+        (
+            {
+                "materials": [
+                    linear_material("wall"),
+                    linear_material("wall"),
+                    linear_material("bg"),
+                ]
+            },
+            "materials[1]: duplicate id 'wall'",
+        ),
         ({"colour": 3}, "colour: Extra inputs are not permitted"),
     ],
 )
@@ -55,10 +73,19 @@ def test_scene_errors_name_the_field_and_value(fields: dict[str, Any], message: 
 
 def test_nan_and_inf_are_rejected_with_their_path() -> None:
     text = json.dumps(scene_doc(cg_real_illuminance=[1.0, 2.0, 3.0])).replace("3.0]", "NaN]")
-    with pytest.raises(InputError, match=r"cg_real_illuminance\[2\]: Input should be a finite number"):
+    with pytest.raises(
+        InputError, match=r"cg_real_illuminance\[2\]: Input should be a finite number"
+    ):
         parse_scene(text, "scene.json")
     mats = [
-        {"id": "wall", "response": {"r": {"kind": "linear", "gain": float("inf"), "offset": 0}, "g": {"kind": "linear", "gain": 1, "offset": 0}, "b": {"kind": "linear", "gain": 1, "offset": 0}}},
+        {
+            "id": "wall",
+            "response": {
+                "r": {"kind": "linear", "gain": float("inf"), "offset": 0},
+                "g": {"kind": "linear", "gain": 1, "offset": 0},
+                "b": {"kind": "linear", "gain": 1, "offset": 0},
+            },
+        },
         linear_material("bg"),
     ]
     with pytest.raises(InputError, match=r"materials\[0\]\.response\.r"):
@@ -74,26 +101,44 @@ def state_doc(**light: Any) -> dict[str, Any]:
 @pytest.mark.parametrize(
     ("light", "message"),
     [
-        ({"intensity": -5}, "lights[0].point.intensity: Input should be greater than or equal to 0 (got -5)"),
-        ({"kind": "emitter", "transparency": 1.5}, "lights[0].emitter.transparency: Input should be less than or equal to 1 (got 1.5)"),
-        ({"kind": "emitter", "transparency": -0.1}, "transparency: Input should be greater than or equal to 0"),
+        (
+            {"intensity": -5},
+            "lights[0].point.intensity: Input should be greater than or equal to 0 (got -5)",
+        ),
+        (
+            {"kind": "emitter", "transparency": 1.5},
+            "lights[0].emitter.transparency: Input should be less than or equal to 1 (got 1.5)",
+        ),
+        (
+            {"kind": "emitter", "transparency": -0.1},
+            "transparency: Input should be greater than or equal to 0",
+        ),
         ({"position": [0, 0]}, "lights[0].point.position"),
         ({"radius": 0}, "radius: Input should be greater than or equal to 0.0001"),
         ({"direction": [0, 0, 0]}, "expected a non-zero direction"),
-        ({"kind": "spot", "inner_angle": 40, "outer_angle": 30}, "expected inner_angle ≤ outer_angle"),
+        (
+            {"kind": "spot", "inner_angle": 40, "outer_angle": 30},
+            "expected inner_angle ≤ outer_angle",
+        ),
         ({"kind": "laser"}, "does not match any of the expected tags"),
         ({"intensity": None}, "intensity may be null only when an IES file gives the candela"),
     ],
 )
-def test_lighting_state_errors_name_the_field_and_value(light: dict[str, Any], message: str) -> None:
+def test_lighting_state_errors_name_the_field_and_value(
+    light: dict[str, Any], message: str
+) -> None:
     with pytest.raises(InputError) as info:
         parse_lighting_state(state_doc(**light), "state.json")
     assert message in str(info.value)
 
 
 def test_lighting_state_rejects_nan_duplicates_and_negative_version() -> None:
-    with pytest.raises(InputError, match=r"lights\[0\]\.point\.position\[2\]: Input should be a finite number"):
-        parse_lighting_state('{"lights": [{"kind": "point", "id": "a", "position": [0, 0, NaN]}]}', "s")
+    with pytest.raises(
+        InputError, match=r"lights\[0\]\.point\.position\[2\]: Input should be a finite number"
+    ):
+        parse_lighting_state(
+            '{"lights": [{"kind": "point", "id": "a", "position": [0, 0, NaN]}]}', "s"
+        )
     two = {"lights": [state_doc()["lights"][0], state_doc()["lights"][0]]}
     with pytest.raises(InputError, match="duplicate light id 'l'"):
         parse_lighting_state(two, "s")
@@ -112,7 +157,9 @@ def test_directions_are_normalised_and_defaults_documented() -> None:
 def test_state_checked_against_scene(make_bundle: BundleMaker) -> None:
     bundle = load_bundle(make_bundle({"floor.ply": plane(2.0)}))
     state = parse_lighting_state(state_doc(kind="emitter", shell_material="glow"), "state.json")
-    with pytest.raises(InputError, match=r"state.json: lights\[0\].shell_material: unknown material id 'glow'"):
+    with pytest.raises(
+        InputError, match=r"state.json: lights\[0\].shell_material: unknown material id 'glow'"
+    ):
         bundle.scene.check_state(state, "state.json")
     baked = parse_lighting_state({"baked": {"lamp": {"scale": 1}}}, "state.json")
     with pytest.raises(InputError, match="unknown baked light 'lamp'"):
@@ -125,7 +172,14 @@ def test_schema_covers_scene_and_state_and_docs_copy_is_current() -> None:
     assert isinstance(defs, dict)
     assert {"Scene", "LightingState"} <= set(defs)
     scene_props = defs["Scene"]["properties"]
-    assert {"materials", "surface", "cg_objects", "baked_lights", "rigs", "default_material"} <= set(scene_props)
+    assert {
+        "materials",
+        "surface",
+        "cg_objects",
+        "baked_lights",
+        "rigs",
+        "default_material",
+    } <= set(scene_props)
     docs = Path(__file__).resolve().parents[1] / "docs" / "scene.schema.json"
     assert json.loads(docs.read_text(encoding="utf-8")) == schema, (
         "docs/scene.schema.json is stale: run `andon scene schema --out docs/scene.schema.json`"
@@ -134,7 +188,9 @@ def test_schema_covers_scene_and_state_and_docs_copy_is_current() -> None:
 
 def test_mesh_that_does_not_parse_names_the_file(make_bundle: BundleMaker, tmp_path: Path) -> None:
     scene = make_bundle({"floor.ply": plane(2.0)})
-    (scene.parent / "floor.ply").write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n")
+    (scene.parent / "floor.ply").write_bytes(
+        b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n"
+    )
     with pytest.raises(InputError, match=r"floor.ply: mesh does not parse"):
         load_bundle(scene)
 
@@ -147,15 +203,20 @@ def test_mesh_with_no_triangles_and_bad_indices(make_bundle: BundleMaker) -> Non
     with pytest.raises(InputError, match=r"face indices must lie in \[0, 2\], got \[0, 7\]"):
         mesh_from_parts([("p", np.eye(3), np.array([[0, 1, 7]]))], "bad.ply")
     with pytest.raises(InputError, match="vertex 1 is not finite"):
-        mesh_from_parts([("p", np.array([[0, 0, 0], [np.nan, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))], "nan.ply")
+        mesh_from_parts(
+            [("p", np.array([[0, 0, 0], [np.nan, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))],
+            "nan.ply",
+        )
     with pytest.raises(InputError, match=r"all 1 are degenerate"):
-        mesh_from_parts([("p", np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.array([[0, 1, 2]]))], "line.ply")
+        mesh_from_parts(
+            [("p", np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.array([[0, 1, 2]]))], "line.ply"
+        )
 
 
 def test_unknown_format_and_missing_file(make_bundle: BundleMaker) -> None:
     from andon.engine.meshes import load_mesh
 
-    with pytest.raises(InputError, match="unknown mesh format '.fbx'"):
+    with pytest.raises(InputError, match=r"unknown mesh format '\.fbx'"):
         load_mesh("room.fbx")
     with pytest.raises(InputError, match="mesh file not found"):
         load_mesh("nowhere.ply")
@@ -169,10 +230,14 @@ def test_obj_parts_map_to_materials(tmp_path: Path) -> None:
         "usemtl floorcloth\nf 1 2 3\nf 1 3 4\n"
         "usemtl wallpaint\nf 1 2 6\nf 1 6 5\n"
     )
-    (tmp_path / "room.mtl").write_text("newmtl floorcloth\nKd 0.5 0.5 0.5\nnewmtl wallpaint\nKd 0.8 0.8 0.8\n")
+    (tmp_path / "room.mtl").write_text(
+        "newmtl floorcloth\nKd 0.5 0.5 0.5\nnewmtl wallpaint\nKd 0.8 0.8 0.8\n"
+    )
     doc = scene_doc(
         materials=[linear_material("tatami"), linear_material("plaster"), linear_material("bg")],
-        surface=[{"mesh": "room.obj", "materials": {"floorcloth": "tatami", "wallpaint": "plaster"}}],
+        surface=[
+            {"mesh": "room.obj", "materials": {"floorcloth": "tatami", "wallpaint": "plaster"}}
+        ],
     )
     (tmp_path / "scene.json").write_text(json.dumps(doc))
     bundle = load_bundle(tmp_path)
@@ -193,7 +258,12 @@ def test_gltf_meshes_load_with_their_node_transforms(tmp_path: Path) -> None:
 
     box = trimesh.creation.box(extents=(1, 1, 1))
     sc = trimesh.Scene()
-    sc.add_geometry(box, node_name="crate", geom_name="crate", transform=trimesh.transformations.translation_matrix([5, 0, 0]))
+    sc.add_geometry(
+        box,
+        node_name="crate",
+        geom_name="crate",
+        transform=trimesh.transformations.translation_matrix([5, 0, 0]),
+    )
     (tmp_path / "crate.glb").write_bytes(sc.export(file_type="glb"))
     doc = scene_doc(surface=[{"mesh": "crate.glb", "material": "wall"}])
     (tmp_path / "scene.json").write_text(json.dumps(doc))
@@ -211,7 +281,9 @@ def test_lightmap_shape_and_uv_count_checked(make_bundle: BundleMaker) -> None:
     root = scene.parent
     np.save(root / "uv.npy", np.zeros((3, 3, 2), np.float32))
     np.save(root / "lamp.npy", np.zeros((4, 4, 3), np.float32))
-    with pytest.raises(InputError, match=r"uv.npy: expected \(2, 3, 2\) uv per surface triangle corner"):
+    with pytest.raises(
+        InputError, match=r"uv.npy: expected \(2, 3, 2\) uv per surface triangle corner"
+    ):
         load_bundle(scene)
     np.save(root / "uv.npy", np.zeros((2, 3, 2), np.float32))
     np.save(root / "lamp.npy", np.zeros((4, 4), np.float32))
@@ -221,5 +293,5 @@ def test_lightmap_shape_and_uv_count_checked(make_bundle: BundleMaker) -> None:
     with pytest.raises(InputError, match="illuminance must be ≥ 0"):
         load_bundle(scene)
     (root / "lamp.npy").write_bytes(b"not numpy")
-    with pytest.raises(InputError, match="not a readable .npy array"):
+    with pytest.raises(InputError, match=r"not a readable \.npy array"):
         load_bundle(scene)

@@ -117,3 +117,13 @@ def test_andon_fit_material_imports_neither_gl_nor_web(tmp_path: Path) -> None:
     loaded = out["loaded"]
     assert isinstance(loaded, list)
     assert not {"moderngl", "fastapi", "uvicorn", "trimesh", "cv2"} & set(loaded)
+
+
+def test_every_public_engine_name_resolves() -> None:
+    import andon.engine as engine
+
+    assert engine.__all__, "andon.engine exports nothing"
+    for name in engine.__all__:
+        assert getattr(engine, name) is not None, name
+    with pytest.raises(AttributeError, match="no attribute 'nope'"):
+        _ = engine.nope

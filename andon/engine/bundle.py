@@ -164,8 +164,7 @@ def load_bundle(path: str | Path) -> SceneBundle:
             mid = part.materials.get(name, part.material)
             if mid is None:
                 raise InputError(
-                    f"mesh part {name!r} has no material: add it to `materials` or set "
-                    f"`material`",
+                    f"mesh part {name!r} has no material: add it to `materials` or set `material`",
                     f"surface[{i}] ({part.mesh})",
                 )
             per_part.append(mat_index[mid])
@@ -203,9 +202,11 @@ def load_bundle(path: str | Path) -> SceneBundle:
 
     lightmaps: dict[str, list[tuple[float, NDArray[np.float64]]]] = {}
     for baked in scene.baked_lights:
-        refs = [(0.0, baked.lightmap)] if baked.lightmap else [
-            (k.time, k.lightmap) for k in baked.keyframes
-        ]
+        refs = (
+            [(0.0, baked.lightmap)]
+            if baked.lightmap
+            else [(k.time, k.lightmap) for k in baked.keyframes]
+        )
         keys = []
         for t, rel in refs:
             arr = _load_array(root / rel, rel)

@@ -302,7 +302,7 @@ def ndc_to_pixel(ndc_xy: ArrayLike, intrinsics: Intrinsics) -> F64:
     )
 
 
-def photometric_frame(axis: ArrayLike) -> F64:
+def photometric_frame(axis: ArrayLike, roll_deg: float = 0.0) -> F64:
     """(3, 3) basis of a light whose photometric axis (θ = 0) is `axis`: columns are the
     world directions of ψ = 0 (x), ψ = 90° (y) and θ = 0 (z = axis).
 
@@ -311,6 +311,8 @@ def photometric_frame(axis: ArrayLike) -> F64:
     the axis is within 2.6° of ±X), and ψ grows counter-clockwise seen from behind the
     light, looking along the axis' opposite: for a downlight (axis −Z) seen from above, from
     +X toward +Y, the IES type C convention (y = x × z; the basis is left-handed).
+    `roll_deg` turns ψ = 0 about the axis by that many degrees (counter-clockwise in the same
+    sense), to aim a luminaire that is not round.
     """
     z = _finite_vector(axis, 3, "axis")
     n = float(np.linalg.norm(z))
@@ -321,6 +323,9 @@ def photometric_frame(axis: ArrayLike) -> F64:
     x = ref - (ref @ z) * z
     x /= np.linalg.norm(x)
     y = np.cross(x, z)
+    if roll_deg:
+        c, s = math.cos(math.radians(roll_deg)), math.sin(math.radians(roll_deg))
+        x, y = c * x + s * y, c * y - s * x
     return np.column_stack([x, y, z])
 
 

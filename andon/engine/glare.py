@@ -45,7 +45,9 @@ def _blur_matrix(size: int, sigma_px: float) -> NDArray[np.float64]:
     return gaussian_weights(sigma_px, idx[:, None] - idx[None, :])
 
 
-def gaussian_blur(image: NDArray[np.float64], sigma_x: float, sigma_y: float) -> NDArray[np.float64]:
+def gaussian_blur(
+    image: NDArray[np.float64], sigma_x: float, sigma_y: float
+) -> NDArray[np.float64]:
     """Exact separable Gaussian blur of (h, w) or (h, w, c) float64 with zero outside.
 
     Cost is O(h·w·(h + w)) whatever σ: the kernel is applied as a dense matrix, so a

@@ -56,6 +56,12 @@ class _LightBase(StrictModel):
         default=(0.0, 0.0, -1.0),
         description="Photometric axis (θ = 0 of the IES file; the spot's axis). Normalised.",
     )
+    roll: float = Field(
+        default=0.0,
+        ge=-360.0,
+        le=360.0,
+        description="Degrees the photometric ψ = 0 plane is turned about `direction`.",
+    )
     shadows: bool = True
     enabled: bool = True
 

@@ -74,7 +74,9 @@ def rasterize_texels(uv: NDArray[np.float64], width: int, height: int) -> Texels
     return Texels(rows, cols, owner[rows, cols], np.clip(bary[rows, cols], 0.0, 1.0))
 
 
-def dilate(lightmap: NDArray[np.float64], covered: NDArray[np.bool_], passes: int = 4) -> NDArray[np.float64]:
+def dilate(
+    lightmap: NDArray[np.float64], covered: NDArray[np.bool_], passes: int = 4
+) -> NDArray[np.float64]:
     """Fill uncovered texels next to covered ones with the mean of their covered neighbours,
     `passes` times, so bilinear filtering at chart seams does not pull in black."""
     out = np.array(lightmap, dtype=np.float64)
@@ -100,7 +102,9 @@ def dilate(lightmap: NDArray[np.float64], covered: NDArray[np.bool_], passes: in
     return out
 
 
-def atlas_uv(vertices: NDArray[np.float64], faces: NDArray[np.int64], resolution: int, padding: int = 2) -> NDArray[np.float64]:
+def atlas_uv(
+    vertices: NDArray[np.float64], faces: NDArray[np.int64], resolution: int, padding: int = 2
+) -> NDArray[np.float64]:
     """Lightmap uv (m, 3, 2) per face corner from an xatlas chart packing, in the faces'
     order, with `padding` texels between charts against bleeding."""
     import xatlas

@@ -95,7 +95,9 @@ def load_mesh(path: str | Path, source: str | None = None) -> TriangleMesh:
     p = Path(path)
     where = source or str(p)
     if p.suffix.lower() not in MESH_SUFFIXES:
-        raise InputError(f"unknown mesh format {p.suffix!r} (expected one of {MESH_SUFFIXES})", where)
+        raise InputError(
+            f"unknown mesh format {p.suffix!r} (expected one of {MESH_SUFFIXES})", where
+        )
     if not p.is_file():
         raise InputError("mesh file not found", where)
     import trimesh
@@ -107,9 +109,7 @@ def load_mesh(path: str | Path, source: str | None = None) -> TriangleMesh:
     return mesh_from_parts(_parts_from_trimesh(loaded, where), where)
 
 
-def mesh_from_parts(
-    parts: list[tuple[str, np.ndarray, np.ndarray]], where: str
-) -> TriangleMesh:
+def mesh_from_parts(parts: list[tuple[str, np.ndarray, np.ndarray]], where: str) -> TriangleMesh:
     """Validate and join named (vertices (n, 3), faces (m, 3)) parts into one mesh."""
     vertices: list[np.ndarray] = []
     faces: list[np.ndarray] = []
@@ -124,7 +124,9 @@ def mesh_from_parts(
         if f.size == 0:
             continue
         if f.ndim != 2 or f.shape[1] != 3:
-            raise InputError(f"part {name!r}: expected triangles, got faces of shape {f.shape}", where)
+            raise InputError(
+                f"part {name!r}: expected triangles, got faces of shape {f.shape}", where
+            )
         if not np.all(np.isfinite(v)):
             bad = int(np.argwhere(~np.isfinite(v))[0, 0])
             raise InputError(f"part {name!r}: vertex {bad} is not finite: {v[bad].tolist()}", where)

@@ -231,7 +231,9 @@ class ReferenceRelighter:
         vn = mesh.vertex_normals()
         nrm = np.zeros_like(rays)
         ok = hits.triangle >= 0
-        nrm[ok] = _unit(np.einsum("kc,kcj->kj", hits.barycentric[ok], vn[mesh.faces[hits.triangle[ok]]]))
+        nrm[ok] = _unit(
+            np.einsum("kc,kcj->kj", hits.barycentric[ok], vn[mesh.faces[hits.triangle[ok]]])
+        )
         return hits.distance, nrm
 
     # -- light -----------------------------------------------------------------------------
@@ -269,7 +271,7 @@ class ReferenceRelighter:
         axis = np.asarray(light.direction, dtype=np.float64)
         if light.ies is not None:
             phot = self.bundle.photometry(light.ies)
-            local = directions @ photometric_frame(axis)
+            local = directions @ photometric_frame(axis, light.roll)
             dist = np.asarray(phot.intensity_local(local), dtype=np.float64)
             if light.intensity is None:
                 out = dist
