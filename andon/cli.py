@@ -22,6 +22,9 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "fit-material": ("fit_material", "fit illuminance-RGB models from lux/RGB measurements"),
     "scene": ("scene", "validate a scene or lighting state, export the JSON Schema"),
     "render": ("render", "render one view of a scene with the float64 reference"),
+    "calibrate": ("calibrate", "calibrate a mono or stereo camera from chessboard images"),
+    "tracker": ("tracker", "read a Polhemus Fastrak and print its records"),
+    "serve": ("serve", "run the relighting service"),
 }
 
 
