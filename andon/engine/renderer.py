@@ -67,7 +67,7 @@ def open_renderer(bundle: SceneBundle, kind: RendererKind = "reference") -> Rend
         return ReferenceRenderer(bundle)
     if kind in ("gl", "auto"):
         try:
-            from andon.engine.gl import GlRenderer  # type: ignore[import-not-found, unused-ignore]
+            from andon.engine.gl import GlRenderer
         except ImportError as exc:
             if kind == "gl":
                 raise InputError(f"the GL engine is not available: {exc}", "renderer") from None

@@ -1,0 +1,130 @@
+"""The headless OpenGL context: made in one place, owned by one thread.
+
+EGL through moderngl/glcontext: the NVIDIA driver where there is a GPU, Mesa's llvmpipe
+where there is none (real OpenGL 4.5, not a mock). Every GL object of the engine is created
+from this context on the thread that created it; `check_thread` guards that rule.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+from dataclasses import dataclass
+from types import TracebackType
+from typing import Any
+
+REQUIRED_GL = 330
+
+
+class GlError(RuntimeError):
+    """A GL failure: no context, a driver error, a shader that does not compile."""
+
+
+@dataclass(frozen=True)
+class GlInfo:
+    """What the context is: vendor, renderer, version and the limits the engine uses."""
+
+    vendor: str
+    renderer: str
+    version: str
+    version_code: int
+    software: bool
+    max_texture_size: int
+    max_texture_units: int
+    max_color_attachments: int
+    max_draw_buffers: int
+
+    def as_dict(self) -> dict[str, Any]:
+        return dict(self.__dict__)
+
+
+class GlContext:
+    """A standalone EGL context owned by the thread that creates it.
+
+    Use as a context manager, or call `release()` (safe twice). Objects made from `ctx` must
+    be released by their owners before the context is.
+    """
+
+    def __init__(self, backend: str | None = None) -> None:
+        import moderngl
+
+        self._owner = threading.get_ident()
+        backend = backend or os.environ.get("ANDON_GL_BACKEND", "egl")
+        try:
+            self.ctx = moderngl.create_standalone_context(
+                require=REQUIRED_GL,
+                backend=backend,  # type: ignore[arg-type]  # the stubs mistype it as a dict
+            )
+        except Exception as exc:  # glcontext raises bare Exceptions for a missing EGL/driver
+            raise GlError(
+                f"cannot create an OpenGL {REQUIRED_GL // 100}.{REQUIRED_GL % 100 // 10} context "
+                f"through {backend}: {exc} (on Debian: apt-get install libegl1 libegl-mesa0 "
+                f"libgl1-mesa-dri)"
+            ) from None
+        self.ctx.gc_mode = "context_gc"
+        # A framebuffer that outlives every engine: bound before an engine releases its own,
+        # since moderngl re-binds the last framebuffer after creating one, and re-binding a
+        # deleted one is GL_INVALID_OPERATION.
+        self._park_target = self.ctx.renderbuffer((1, 1), 4)
+        self._park = self.ctx.framebuffer([self._park_target])
+        self._released = False
+
+    def check_thread(self) -> None:
+        """Raise GlError when called from a thread other than the owner."""
+        if threading.get_ident() != self._owner:
+            raise GlError("the GL context is used from a thread that does not own it")
+
+    @property
+    def info(self) -> GlInfo:
+        i = self.ctx.info
+        renderer = str(i.get("GL_RENDERER", ""))
+        return GlInfo(
+            vendor=str(i.get("GL_VENDOR", "")),
+            renderer=renderer,
+            version=str(i.get("GL_VERSION", "")),
+            version_code=int(self.ctx.version_code),
+            software=any(s in renderer.lower() for s in ("llvmpipe", "softpipe", "swrast")),
+            max_texture_size=int(i.get("GL_MAX_TEXTURE_SIZE", 0)),
+            max_texture_units=int(self.ctx.max_texture_units),
+            max_color_attachments=int(i.get("GL_MAX_COLOR_ATTACHMENTS", 0)),
+            max_draw_buffers=int(i.get("GL_MAX_DRAW_BUFFERS", 0)),
+        )
+
+    def check_error(self, where: str) -> None:
+        """Raise GlError if the driver reports an error."""
+        err = self.ctx.error
+        if err != "GL_NO_ERROR":
+            raise GlError(f"{where}: {err}")
+
+    def park(self) -> None:
+        """Bind the context's own framebuffer (call before releasing framebuffers)."""
+        self._park.use()
+
+    def collect(self) -> None:
+        """Free GL objects dropped since the last call (context_gc mode): once per frame."""
+        # moderngl queues the handle of every collected wrapper, also of those released
+        # explicitly before; those handles are already invalid and cannot be released again
+        queue = self.ctx.objects
+        live = [obj for obj in queue if hasattr(obj, "release")]
+        queue.clear()
+        queue.extend(live)
+        self.ctx.gc()
+
+    def release(self) -> None:
+        if not self._released:
+            self._released = True
+            self._park.release()
+            self._park_target.release()
+            self.collect()
+            self.ctx.release()
+
+    def __enter__(self) -> GlContext:
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.release()

@@ -1,0 +1,491 @@
+"""The real-time relighting pipeline on the GPU (DESIGN.md §1, real-time steps 4–9).
+
+Per frame, for all views side by side in one submission: upload the captured images,
+render the G-buffer (surface model, CG objects, exact emitter spheres), update the shadow
+tiles of lights that moved, run the relighting pass (ΔE per pixel, baked lightmaps, the
+illuminance–RGB conversion), blur the emitter layer into glare, read back 8-bit RGB.
+
+Only what the scene and state need runs: shader variants are compiled per set of features
+(lights, IES, shadows, tables, CG objects, baked lights, glare), the glare passes run only
+when an emitter is in view with strength > 0, shadow tiles only for lights that changed, and
+lights that provably change no pixel by half a code value are skipped (`culling.py`).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from andon.engine.bundle import SceneBundle
+from andon.engine.culling import negligible
+from andon.engine.errors import InputError
+from andon.engine.geometry import gl_projection, photometric_frame
+from andon.engine.gl.context import GlContext
+from andon.engine.gl.glare_pass import GlarePass
+from andon.engine.gl.scene_gpu import GpuSettings, SceneGpu
+from andon.engine.gl.shaders import build_program
+from andon.engine.gl.shadows import ShadowAtlas
+from andon.engine.glare import sigma_pixels
+from andon.engine.lighting import Emitter, LightingState, PointLight, SpotLight
+from andon.engine.reference import View
+
+AnyLight = PointLight | SpotLight | Emitter
+KIND_CODE = {"point": 0.0, "spot": 1.0, "emitter": 2.0}
+
+
+@dataclass
+class FrameStats:
+    """Milliseconds per stage of the last frame, and what ran."""
+
+    upload_ms: float = 0.0
+    gbuffer_ms: float = 0.0
+    shadows_ms: float = 0.0
+    lighting_ms: float = 0.0
+    glare_ms: float = 0.0
+    readback_ms: float = 0.0
+    lights_used: int = 0
+    lights_culled: int = 0
+    shadow_tiles_rendered: int = 0
+    glare: bool = False
+    variant: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def total_ms(self) -> float:
+        return (
+            self.upload_ms
+            + self.gbuffer_ms
+            + self.shadows_ms
+            + self.lighting_ms
+            + self.glare_ms
+            + self.readback_ms
+        )
+
+
+class GlEngine:
+    """`Engine(scene)`: relights views of one scene bundle with OpenGL.
+
+    Create, use and close on one thread (the context's owner). `relight(views, state)`
+    returns (h, w, 3) uint8 RGB images, one per view; all views must share one image size.
+    """
+
+    name = "gl"
+
+    def __init__(
+        self,
+        bundle: SceneBundle,
+        settings: GpuSettings | None = None,
+        context: GlContext | None = None,
+    ) -> None:
+        self.settings = settings or GpuSettings()
+        self._own_context = context is None
+        self.gl = context or GlContext()
+        self.ctx = self.gl.ctx
+        self.bundle = bundle
+        self.scene = bundle.scene
+        self.gpu = SceneGpu(self.ctx, bundle, self.settings)
+        self.shadows = ShadowAtlas(self.ctx, self.gpu, self.settings)
+        self.glare = GlarePass(self.ctx, self.settings)
+        self._gbuffer_prog = build_program(self.ctx, "gbuffer.glsl")
+        self._gbuffer_vao = self.ctx.vertex_array(
+            self._gbuffer_prog,
+            [(self.gpu.vbo, "3f 3f 2f 3f", "in_position", "in_normal", "in_uv", "in_ids")],
+        )
+        self._shell_prog = build_program(self.ctx, "shell.glsl")
+        self._shell_vao = self.ctx.vertex_array(
+            self._shell_prog, [(self.gpu.cube, "3f", "in_corner")]
+        )
+        self._relight: dict[tuple[Any, ...], tuple[Any, Any]] = {}
+        self._targets: dict[tuple[int, int, bool], dict[str, Any]] = {}
+        self._virtual_cg = self._virtual_cg_illuminance()
+        self.stats = FrameStats()
+        self._closed = False
+
+    # -- set-up --------------------------------------------------------------------------
+
+    def _virtual_cg_illuminance(self) -> NDArray[np.float32]:
+        """f⁻¹(f(E estimate)) per CG object, as the reference computes it (float64)."""
+        out = []
+        for obj in self.scene.cg_objects:
+            e = np.asarray(obj.real_illuminance or self.scene.cg_real_illuminance, dtype=np.float64)
+            f = self.gpu.materials[self.scene.material_index(obj.material)]
+            out.append(f.inverse(f.forward(e[None]))[0])
+        return np.asarray(out, dtype=np.float32).reshape(-1, 3)
+
+    def _targets_for(self, width: int, height: int, glare: bool) -> dict[str, Any]:
+        key = (width, height, glare)
+        if key not in self._targets:
+            ctx = self.ctx
+            size = (width, height)
+            t: dict[str, Any] = {}
+            t["captured"] = ctx.texture(size, 3, dtype="f1")
+            t["captured"].filter = (ctx.NEAREST, ctx.NEAREST)
+            t["g"] = [ctx.texture(size, 4, dtype="f4") for _ in range(3)]
+            for g in t["g"]:
+                g.filter = (ctx.NEAREST, ctx.NEAREST)
+            t["depth"] = ctx.depth_renderbuffer(size)
+            t["gfbo"] = ctx.framebuffer(t["g"], t["depth"])
+            t["final"] = ctx.renderbuffer(size, 4, dtype="f1")
+            t["final_fbo"] = ctx.framebuffer([t["final"]])
+            if glare:
+                dtype = "f2" if self.settings.half_float else "f4"
+                t["relit"] = ctx.texture(size, 4, dtype=dtype)
+                t["layer"] = ctx.texture(size, 4, dtype=dtype)
+                for x in (t["relit"], t["layer"]):
+                    x.filter = (ctx.NEAREST, ctx.NEAREST)
+                t["relit_fbo"] = ctx.framebuffer([t["relit"], t["layer"]])
+            self._targets[key] = t
+        return self._targets[key]
+
+    def _relight_program(self, defines: dict[str, Any]) -> tuple[Any, Any]:
+        key = tuple(sorted(defines.items()))
+        if key not in self._relight:
+            prog = build_program(self.ctx, "relight.glsl", defines)
+            self._relight[key] = (prog, self.ctx.vertex_array(prog, []))
+        return self._relight[key]
+
+    # -- per frame -----------------------------------------------------------------------
+
+    def _active_lights(self, state: LightingState) -> tuple[list[AnyLight], int]:
+        lights = [x for x in state.lights if x.enabled and (x.intensity is None or x.intensity > 0)]
+        if not self.settings.cull:
+            return lights, 0
+        kept = []
+        for light in lights:
+            peak = self._peak(light)
+            if negligible(light, peak, self.gpu.bbox, self.gpu.materials):
+                continue
+            kept.append(light)
+        return kept, len(lights) - len(kept)
+
+    def _peak(self, light: AnyLight) -> float:
+        if light.ies is not None and light.intensity is None:
+            return float(self.bundle.photometry(light.ies).max_candela)
+        return float(light.intensity or 0.0)
+
+    def _light_uniforms(
+        self, lights: list[AnyLight], origin: NDArray[np.float64], slots: dict[str, Any]
+    ) -> NDArray[np.float32]:
+        out = np.zeros((len(lights) * 7, 4), dtype=np.float64)
+        for i, light in enumerate(lights):
+            basis = photometric_frame(light.direction, light.roll)
+            rel = np.asarray(light.position, dtype=np.float64) - origin
+            if light.ies is not None:
+                layer = float(self.gpu.ies_layer(light.ies))
+                peak = float(self.bundle.photometry(light.ies).max_candela)
+                scale = peak if light.intensity is None else float(light.intensity)
+            else:
+                layer, scale = -1.0, float(light.intensity or 0.0)
+            cos_in = cos_out = 0.0
+            if isinstance(light, SpotLight):
+                cos_in = math.cos(math.radians(light.inner_angle))
+                cos_out = math.cos(math.radians(light.outer_angle))
+            slot = slots.get(light.id)
+            out[i * 7 + 0] = (*rel, light.radius)
+            out[i * 7 + 1] = (*light.color, scale)
+            out[i * 7 + 2] = (*basis[:, 2], KIND_CODE[light.kind])
+            out[i * 7 + 3] = (*basis[:, 0], cos_in)
+            out[i * 7 + 4] = (*basis[:, 1], cos_out)
+            t = light.transparency if isinstance(light, Emitter) else 1.0
+            out[i * 7 + 5] = (
+                layer,
+                t,
+                -1.0 if slot is None else float(slot.first_tile),
+                0.0 if slot is None else float(slot.kind),
+            )
+            out[i * 7 + 6] = (
+                0.0 if slot is None else slot.far,
+                0.0 if slot is None else slot.tan_half,
+                0.0,
+                0.0,
+            )
+        return out.astype(np.float32)
+
+    def _emitters_in_view(self, lights: Sequence[AnyLight], views: Sequence[View]) -> bool:
+        """Whether any emitter's sphere can cover a pixel of any view (a conservative test
+        against each view's frustum)."""
+        for light in lights:
+            if not isinstance(light, Emitter):
+                continue
+            for v in views:
+                c = v.pose.to_camera(np.asarray(light.position))
+                r = light.shell_radius
+                if c[2] + r <= 0:
+                    continue
+                intr = v.intrinsics
+                z = max(c[2], 1e-9)
+                # the sphere's projected centre and a generous radius in pixels
+                u = intr.fx * c[0] / z + intr.cx
+                w = intr.fy * c[1] / z + intr.cy
+                if c[2] - r <= 0:
+                    return True
+                rad = max(intr.fx, intr.fy) * r / math.sqrt(max(c[2] ** 2 - r * r, 1e-18)) + 2
+                if -rad <= u <= intr.width + rad and -rad <= w <= intr.height + rad:
+                    return True
+        return False
+
+    def relight(self, views: Sequence[View], state: LightingState) -> list[NDArray[np.uint8]]:
+        """Relit (h, w, 3) uint8 RGB images, one per view, against one state snapshot."""
+        if self._closed:
+            raise RuntimeError("engine is closed")
+        self.gl.check_thread()
+        if not views:
+            return []
+        sizes = {(v.intrinsics.width, v.intrinsics.height) for v in views}
+        if len(sizes) != 1:
+            raise InputError(f"expected views of one image size, got {sorted(sizes)}", "views")
+        self.scene.check_state(state)
+        (w, h), n = sizes.pop(), len(views)
+        if n * w > self.gl.info.max_texture_size:
+            raise InputError(f"{n} views of width {w} exceed the GL texture size", "views")
+        stats = FrameStats()
+        ctx = self.ctx
+        origin = np.asarray(views[0].pose.position, dtype=np.float64)
+        lights, stats.lights_culled = self._active_lights(state)
+        stats.lights_used = len(lights)
+        emitters = [x for x in lights if isinstance(x, Emitter)]
+        shells = [x for x in state.lights if isinstance(x, Emitter) and x.enabled]
+        glare = state.glare.strength > 0 and bool(shells) and self._emitters_in_view(shells, views)
+        stats.glare = glare
+        t = self._targets_for(n * w, h, glare)
+
+        t0 = time.perf_counter()
+        captured = np.concatenate([v.image for v in views], axis=1)
+        t["captured"].write(np.ascontiguousarray(captured).tobytes())
+        self.gpu.update_baked(state.time)
+        t1 = time.perf_counter()
+
+        # shells are drawn for every enabled emitter, lit or culled, so their slots must
+        # exist: emitters that were culled still get a (dark) slot for their shell
+        slot_lights = lights + [e for e in shells if e not in emitters]
+        shadowed = [x for x in lights if x.shadows]
+        before = self.shadows.renders
+        shadow_slots = self.shadows.update(shadowed)
+        stats.shadow_tiles_rendered = self.shadows.renders - before
+        t2 = time.perf_counter()
+
+        self._render_gbuffer(views, slot_lights, t, origin, w, h)
+        t3 = time.perf_counter()
+
+        defines = {
+            "N_LIGHTS": len(slot_lights),
+            "N_MAT": len(self.scene.materials),
+            "N_CG": len(self.scene.cg_objects),
+            "N_BAKED": len(self.gpu.baked_ids),
+            "N_CACHED": 0,
+            "HAS_TABLE": self.gpu.has_table,
+            "LUT_SIZE": self.settings.lut_size,
+            "HAS_IES": any(x.ies for x in lights),
+            "HAS_SHADOWS": bool(shadow_slots),
+            "GLARE": glare,
+        }
+        stats.variant = defines
+        prog, vao = self._relight_program(defines)
+        units = self._bind_relight(prog, t, state, slot_lights, lights, origin, shadow_slots)
+        target = t["relit_fbo"] if glare else t["final_fbo"]
+        target.use()
+        target.viewport = (0, 0, n * w, h)
+        ctx.disable(ctx.DEPTH_TEST)
+        vao.render(vertices=3)
+        del units
+        t4 = time.perf_counter()
+
+        if glare:
+            sx, sy = sigma_pixels(state.glare.sigma, views[0].intrinsics)
+            self.glare.run(
+                t["relit"], t["layer"], w, (sx, sy), state.glare.strength, t["final_fbo"]
+            )
+        t5 = time.perf_counter()
+        raw = t["final_fbo"].read(components=3, dtype="f1")
+        image = np.frombuffer(raw, dtype=np.uint8).reshape(h, n * w, 3)
+        out = [np.ascontiguousarray(image[:, i * w : (i + 1) * w]) for i in range(n)]
+        t6 = time.perf_counter()
+        self.gl.collect()
+        stats.upload_ms = (t1 - t0) * 1e3
+        stats.shadows_ms = (t2 - t1) * 1e3
+        stats.gbuffer_ms = (t3 - t2) * 1e3
+        stats.lighting_ms = (t4 - t3) * 1e3
+        stats.glare_ms = (t5 - t4) * 1e3
+        stats.readback_ms = (t6 - t5) * 1e3
+        self.stats = stats
+        return out
+
+    def _render_gbuffer(
+        self,
+        views: Sequence[View],
+        slot_lights: list[AnyLight],
+        t: dict[str, Any],
+        origin: NDArray[np.float64],
+        w: int,
+        h: int,
+    ) -> None:
+        ctx = self.ctx
+        fbo = t["gfbo"]
+        fbo.use()
+        fbo.viewport = (0, 0, len(views) * w, h)
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.disable(ctx.CULL_FACE)
+        anchor_rel = self.gpu.anchor - origin
+        near, far = self._depth_range(views)
+        for i, v in enumerate(views):
+            fbo.viewport = (i * w, 0, w, h)
+            eye_rel = np.asarray(v.pose.position, dtype=np.float64) - origin
+            r = v.pose.rotation
+            view = np.eye(4)
+            view[:3, :3] = r.T
+            view[:3, 3] = -r.T @ eye_rel
+            proj = gl_projection(v.intrinsics, near, far)
+            clip_from_origin = proj @ view
+            translate = np.eye(4)
+            translate[:3, 3] = anchor_rel
+            clip_from_anchor = clip_from_origin @ translate
+            p = self._gbuffer_prog
+            p["u_clip_from_anchor"].write(clip_from_anchor.T.astype(np.float32).tobytes())
+            p["u_anchor_to_origin"].value = tuple(anchor_rel.astype(np.float32))
+            self._gbuffer_vao.render()
+            s = self._shell_prog
+            for slot, light in enumerate(slot_lights):
+                if not isinstance(light, Emitter):
+                    continue
+                centre = np.asarray(light.position, dtype=np.float64) - origin
+                s["u_sphere"].value = (*centre.astype(np.float32), light.shell_radius)
+                s["u_clip_from_origin"].write(clip_from_origin.T.astype(np.float32).tobytes())
+                s["u_eye"].value = tuple(eye_rel.astype(np.float32))
+                s["u_forward"].value = tuple(r[:, 2].astype(np.float32))
+                s["u_depth"].value = (near, far)
+                s["u_material"].value = float(self.scene.material_index(light.shell_material))
+                s["u_slot"].value = float(slot)
+                self._shell_vao.render()
+
+    def _depth_range(self, views: Sequence[View]) -> tuple[float, float]:
+        """Near and far planes that hold the whole scene for every view."""
+        lo, hi = self.gpu.bbox
+        corners = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+        )
+        far = max(float(np.linalg.norm(corners - v.pose.position, axis=1).max()) for v in views)
+        far = far * 1.05 + 1.0
+        return max(far * 1e-6, 1e-4), far
+
+    def _bind_relight(
+        self,
+        prog: Any,
+        t: dict[str, Any],
+        state: LightingState,
+        slot_lights: list[AnyLight],
+        lit: list[AnyLight],
+        origin: NDArray[np.float64],
+        shadow_slots: dict[str, Any],
+    ) -> list[int]:
+        units: list[int] = []
+
+        def bind(name: str, tex: Any) -> None:
+            if name in prog:
+                unit = len(units)
+                tex.use(unit)
+                prog[name].value = unit
+                units.append(unit)
+
+        bind("u_captured", t["captured"])
+        for k in range(3):
+            bind(f"u_g{k}", t["g"][k])
+        prog["u_response"].write(self.gpu.response_uniform.tobytes())
+        if self.gpu.lut is not None:
+            bind("u_lut", self.gpu.lut)
+        prog["u_tone"].value = tuple(float(x) for x in state.tone)
+        if "u_default_material" in prog:
+            prog["u_default_material"].value = self.scene.material_index(
+                self.scene.default_material
+            )
+        if "u_virtual_e_cg" in prog and len(self._virtual_cg):
+            prog["u_virtual_e_cg"].write(self._virtual_cg.tobytes())
+        if slot_lights:
+            # culled emitters keep a slot for their shell with zero intensity
+            uniforms = self._light_uniforms(slot_lights, origin, shadow_slots)
+            for i, light in enumerate(slot_lights):
+                if light not in lit:
+                    uniforms[i * 7 + 1, 3] = 0.0
+            if "u_lights" in prog:
+                prog["u_lights"].write(uniforms.tobytes())
+            shell_e = np.zeros((len(slot_lights), 3), dtype=np.float32)
+            for i, light in enumerate(slot_lights):
+                if isinstance(light, Emitter):
+                    f = self.gpu.materials[self.scene.material_index(light.shell_material)]
+                    e = np.asarray(self.scene.cg_real_illuminance, dtype=np.float64)
+                    shell_e[i] = f.inverse(f.forward(e[None]))[0]
+            if "u_virtual_e_shell" in prog:
+                prog["u_virtual_e_shell"].write(shell_e.tobytes())
+        if self.gpu.ies is not None:
+            bind("u_ies", self.gpu.ies)
+            if "u_ies_size" in prog:
+                prog["u_ies_size"].value = (
+                    float(self.settings.ies_theta),
+                    float(self.settings.ies_psi),
+                )
+        if shadow_slots:
+            bind("u_shadow", self.shadows.texture)
+            prog["u_atlas"].value = self.shadows.atlas_uniform
+        if self.gpu.baked is not None:
+            bind("u_baked", self.gpu.baked)
+            gains = np.zeros((len(self.gpu.baked_ids), 3), dtype=np.float32)
+            for b, bid in enumerate(self.gpu.baked_ids):
+                live = state.baked.get(bid)
+                scale = 1.0 if live is None else live.scale
+                color = (1.0, 1.0, 1.0) if live is None else live.color
+                gains[b] = np.asarray(color) * scale
+            if "u_baked_gain" in prog:
+                prog["u_baked_gain"].write(gains.tobytes())
+        return units
+
+    # -- life cycle ----------------------------------------------------------------------
+
+    def close(self) -> None:
+        """Release every GL object in reverse order of creation; safe to call twice."""
+        if self._closed:
+            return
+        self._closed = True
+        self.gl.park()
+        for tgt in self._targets.values():
+            for name in (
+                "final_fbo",
+                "final",
+                "gfbo",
+                "depth",
+                "captured",
+                "relit_fbo",
+                "relit",
+                "layer",
+            ):
+                if name in tgt:
+                    tgt[name].release()
+            for g in tgt["g"]:
+                g.release()
+        self._targets.clear()
+        for prog, vao in self._relight.values():
+            vao.release()
+            prog.release()
+        self._relight.clear()
+        self._shell_vao.release()
+        self._shell_prog.release()
+        self._gbuffer_vao.release()
+        self._gbuffer_prog.release()
+        self.glare.release()
+        self.shadows.release()
+        self.gpu.release()
+        if self._own_context:
+            self.gl.release()
+
+    def __enter__(self) -> GlEngine:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+GlRenderer = GlEngine

@@ -1,0 +1,130 @@
+"""Glare on the GPU: the separable normalised Gaussian of `andon.engine.glare` over the
+emitter layer, at full resolution for small σ and on a layer downsampled by 2^k for large σ
+(so no pass takes more than ⌈4·glare_max_sigma⌉ + 1 taps a side: bounded cost), then added
+to the relit frame with the state's strength."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+import numpy as np
+
+from andon.engine.gl.scene_gpu import GpuSettings
+from andon.engine.gl.shaders import build_program
+from andon.engine.glare import gaussian_weights
+
+
+def glare_plan(
+    sigma_px: float, eye_width: int, height: int, max_sigma: float
+) -> tuple[int, float, int]:
+    """(levels k, σ at that level in px, taps a side) for a blur of `sigma_px` pixels."""
+    k = 0
+    while (
+        sigma_px / 2**k > max_sigma
+        and eye_width % 2 ** (k + 1) == 0
+        and eye_width >> (k + 1) >= 8
+        and height >> (k + 1) >= 8
+    ):
+        k += 1
+    level_sigma = sigma_px / 2**k
+    taps = 1 if level_sigma <= 0 else max(1, math.ceil(4.0 * level_sigma) + 1)
+    return k, level_sigma, taps
+
+
+class GlarePass:
+    """Owns the glare programs and the ping-pong textures of each level."""
+
+    def __init__(self, ctx: Any, settings: GpuSettings) -> None:
+        self.ctx = ctx
+        self.settings = settings
+        self._programs: dict[tuple[str, int], Any] = {}
+        self._vao: dict[tuple[str, int], Any] = {}
+        self._targets: dict[tuple[int, int, int], tuple[Any, Any]] = {}
+
+    def _program(self, kind: str, taps: int = 1) -> tuple[Any, Any]:
+        key = (kind, taps)
+        if key not in self._programs:
+            name = "downsample.glsl" if kind == "down" else "glare.glsl"
+            defines = {"TAPS": taps, "COMPOSITE": kind == "composite"}
+            prog = build_program(self.ctx, name, defines if name == "glare.glsl" else None)
+            self._programs[key] = prog
+            self._vao[key] = self.ctx.vertex_array(prog, [])
+        return self._programs[key], self._vao[key]
+
+    def _target(self, w: int, h: int, slot: int) -> tuple[Any, Any]:
+        key = (w, h, slot)
+        if key not in self._targets:
+            dtype = "f2" if self.settings.half_float else "f4"
+            tex = self.ctx.texture((w, h), 4, dtype=dtype)
+            tex.filter = (self.ctx.LINEAR, self.ctx.LINEAR)
+            tex.repeat_x = tex.repeat_y = False
+            self._targets[key] = (tex, self.ctx.framebuffer([tex]))
+        return self._targets[key]
+
+    def run(
+        self,
+        relit: Any,
+        layer: Any,
+        eye_width: int,
+        sigma_px: tuple[float, float],
+        strength: float,
+        out_fbo: Any,
+    ) -> None:
+        """Blur `layer`, add strength × blur to `relit`, write 8-bit codes into `out_fbo`."""
+        w, h = layer.size
+        sigma = max(sigma_px)
+        k, _, _ = glare_plan(sigma, eye_width, h, self.settings.glare_max_sigma)
+        src = layer
+        cw, ch, ew = w, h, eye_width
+        for level in range(k):
+            cw, ch, ew = cw // 2, ch // 2, ew // 2
+            tex, fbo = self._target(cw, ch, 10 + level)
+            prog, vao = self._program("down")
+            src.use(0)
+            prog["u_source"].value = 0
+            fbo.use()
+            fbo.viewport = (0, 0, cw, ch)
+            vao.render(vertices=3)
+            src = tex
+        scale = 2**k
+        for axis, s in ((0, sigma_px[0] / scale), (1, sigma_px[1] / scale)):
+            if s <= 0:
+                continue
+            taps = max(1, math.ceil(4.0 * s) + 1)
+            prog, vao = self._program("blur", taps)
+            weights = gaussian_weights(s, np.arange(taps, dtype=np.float64)).astype(np.float32)
+            tex, fbo = self._target(cw, ch, axis)
+            src.use(0)
+            prog["u_source"].value = 0
+            prog["u_direction"].value = (1.0, 0.0) if axis == 0 else (0.0, 1.0)
+            prog["u_weights"].write(weights.tobytes())
+            prog["u_eye_width"].value = ew
+            fbo.use()
+            fbo.viewport = (0, 0, cw, ch)
+            vao.render(vertices=3)
+            src = tex
+        prog, vao = self._program("composite")
+        relit.use(0)
+        src.use(1)
+        prog["u_relit"].value = 0
+        prog["u_blurred"].value = 1
+        prog["u_strength"].value = strength
+        prog["u_eye_width"].value = eye_width
+        prog["u_low_eye_width"].value = ew
+        prog["u_blur_scale"].value = (cw / w, ch / h) if k else (1.0, 1.0)
+        out_fbo.use()
+        out_fbo.viewport = (0, 0, w, h)
+        vao.render(vertices=3)
+
+    def release(self) -> None:
+        for tex, fbo in self._targets.values():
+            fbo.release()
+            tex.release()
+        for vao in self._vao.values():
+            vao.release()
+        for prog in self._programs.values():
+            prog.release()
+        self._targets.clear()
+        self._vao.clear()
+        self._programs.clear()

@@ -1,0 +1,217 @@
+"""A scene bundle's GPU resources: geometry buffers, material tables, IES textures and
+lightmaps, created from the bundle once and released together.
+
+Vertices are stored relative to the scene's anchor (the centre of its bounding box), so
+float32 on the GPU only has to resolve the room's own extent even when the room is
+kilometres from the world origin (DESIGN.md §3).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from andon.engine.bundle import Geometry, SceneBundle
+from andon.engine.errors import InputError
+from andon.engine.response import LinearResponse, PowerResponse, TableResponse
+
+LAYER_SURFACE = 1.0
+LAYER_CG = 2.0
+
+
+@dataclass(frozen=True)
+class GpuSettings:
+    """The knobs of the GPU path (each has a measured price in `andon bench`)."""
+
+    lut_size: int = 1024
+    ies_theta: int = 721
+    ies_psi: int = 360
+    shadow_resolution: int = 1024
+    shadow_kind: str = "cube"  # "cube" or "paraboloid" for point lights and emitters
+    glare_max_sigma: float = 3.0  # px at the blurred level; larger σ blurs a downsampled layer
+    half_float: bool = False
+    cull: bool = True
+    paraboloid_edge: float = 0.15  # m, tessellation of the geometry for paraboloid maps
+
+
+def _unindexed(geom: Geometry, layer: float, anchor: NDArray[np.float64]) -> NDArray[np.float32]:
+    """(3·m, 11) float32 rows: position (anchor-relative), face normal, uv, layer, material,
+    object: one row per triangle corner."""
+    m = geom.n_faces
+    pos = geom.vertices[geom.faces].reshape(-1, 3) - anchor
+    nrm = np.repeat(geom.face_normals(), 3, axis=0)
+    uv = geom.uv.reshape(-1, 2) if geom.uv is not None else np.zeros((3 * m, 2))
+    ids = np.column_stack(
+        [
+            np.full(3 * m, layer),
+            np.repeat(geom.face_material, 3).astype(np.float64),
+            np.repeat(geom.face_object, 3).astype(np.float64),
+        ]
+    )
+    return np.hstack([pos, nrm, uv, ids]).astype(np.float32)
+
+
+def tessellate(vertices: NDArray[np.float64], max_edge: float) -> NDArray[np.float64]:
+    """Split unindexed triangles (3·m, 3) until no edge is longer than `max_edge` metres
+    (each pass halves the longest edges' triangles into four)."""
+    tri = vertices.reshape(-1, 3, 3)
+    for _ in range(12):
+        e = np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=2).max(axis=1)
+        big = e > max_edge
+        if not big.any():
+            break
+        t = tri[big]
+        a, b, c = t[:, 0], t[:, 1], t[:, 2]
+        ab, bc, ca = (a + b) / 2, (b + c) / 2, (c + a) / 2
+        split = np.concatenate(
+            [
+                np.stack([a, ab, ca], 1),
+                np.stack([ab, b, bc], 1),
+                np.stack([ca, bc, c], 1),
+                np.stack([ab, bc, ca], 1),
+            ]
+        )
+        tri = np.concatenate([tri[~big], split])
+    return tri.reshape(-1, 3)
+
+
+class SceneGpu:
+    """GPU copies of one bundle's static data. Owned by the engine; `release()` frees all."""
+
+    def __init__(self, ctx: Any, bundle: SceneBundle, settings: GpuSettings) -> None:
+        self.ctx = ctx
+        self.bundle = bundle
+        self.settings = settings
+        scene = bundle.scene
+        layers = [(bundle.surface, LAYER_SURFACE)]
+        if bundle.cg is not None:
+            layers.append((bundle.cg, LAYER_CG))
+        all_v = np.concatenate([g.vertices for g, _ in layers])
+        self.bbox = (all_v.min(axis=0), all_v.max(axis=0))
+        self.anchor = 0.5 * (self.bbox[0] + self.bbox[1])
+        self.extent = float(np.linalg.norm(self.bbox[1] - self.bbox[0]))
+        rows = np.concatenate([_unindexed(g, layer, self.anchor) for g, layer in layers])
+        self._objects: list[Any] = []
+        self.vbo = self._keep(ctx.buffer(rows.tobytes()))
+        self.n_vertices = len(rows)
+        self.shadow_vbo = self._keep(ctx.buffer(np.ascontiguousarray(rows[:, :3]).tobytes()))
+        self._paraboloid_vbo: Any = None
+        self.materials = [m.response for m in scene.materials]
+        self.response_uniform, lut_rows = self._responses()
+        self.lut = None
+        if lut_rows:
+            table = np.stack(lut_rows).astype(np.float32)
+            self.lut = self._keep(
+                ctx.texture((table.shape[1], table.shape[0]), 1, table.tobytes(), dtype="f4")
+            )
+            self.lut.filter = (ctx.NEAREST, ctx.NEAREST)
+        self.cube = self._keep(ctx.buffer(_CUBE.tobytes()))
+        self.baked_ids = [b.id for b in scene.baked_lights]
+        self.baked = None
+        self._baked_time: float | None = None
+        if self.baked_ids:
+            shapes = {bundle.lightmaps[b][0][1].shape for b in self.baked_ids}
+            if len(shapes) != 1:
+                raise InputError(
+                    f"the GL engine needs every lightmap at one resolution, got {sorted(shapes)}",
+                    "baked_lights",
+                )
+            h, w, _ = shapes.pop()
+            self.baked = self._keep(ctx.texture_array((w, h, len(self.baked_ids)), 3, dtype="f4"))
+            self.baked.filter = (ctx.LINEAR, ctx.LINEAR)
+            self.baked.repeat_x = self.baked.repeat_y = False
+        self._ies_layers: dict[str, int] = {}
+        self.ies: Any = None
+
+    def _keep(self, obj: Any) -> Any:
+        self._objects.append(obj)
+        return obj
+
+    def _responses(self) -> tuple[NDArray[np.float32], list[NDArray[np.float32]]]:
+        out = np.zeros((len(self.materials) * 6, 4), dtype=np.float32)
+        rows: list[NDArray[np.float32]] = []
+        for m, resp in enumerate(self.materials):
+            for k, ch in enumerate((resp.r, resp.g, resp.b)):
+                i = (m * 3 + k) * 2
+                if isinstance(ch, LinearResponse):
+                    out[i] = (0.0, ch.gain, ch.offset, 1.0)
+                    out[i + 1] = (ch.saturation_lux, ch.black_level, ch.max_code, -1.0)
+                elif isinstance(ch, PowerResponse):
+                    out[i] = (1.0, ch.scale, ch.offset, ch.exponent)
+                    out[i + 1] = (ch.saturation_lux, ch.black_level, ch.max_code, -1.0)
+                else:
+                    assert isinstance(ch, TableResponse)
+                    lut = ch.to_lut(self.settings.lut_size)
+                    out[i] = (2.0, 0.0, 0.0, lut.warp)
+                    out[i + 1] = (lut.e_max, lut.black_level, lut.max_code, float(len(rows)))
+                    rows += [lut.forward, lut.inverse]
+        return out, rows
+
+    @property
+    def has_table(self) -> bool:
+        return self.lut is not None
+
+    def paraboloid_vbo(self) -> Any:
+        """Positions tessellated finely enough for paraboloid projection (made on first use)."""
+        if self._paraboloid_vbo is None:
+            pos = np.frombuffer(self.shadow_vbo.read(), dtype=np.float32).reshape(-1, 3)
+            fine = tessellate(pos.astype(np.float64), self.settings.paraboloid_edge)
+            self._paraboloid_vbo = self._keep(self.ctx.buffer(fine.astype(np.float32).tobytes()))
+        return self._paraboloid_vbo
+
+    def ies_layer(self, relpath: str) -> int:
+        """Texture-array layer of an IES file, uploading every file used so far on change."""
+        if relpath not in self._ies_layers:
+            self._ies_layers[relpath] = len(self._ies_layers)
+            if self.ies is not None:
+                self._objects.remove(self.ies)
+                self.ies.release()
+            n_t, n_p = self.settings.ies_theta, self.settings.ies_psi
+            tables = []
+            for path in self._ies_layers:
+                phot = self.bundle.photometry(path)
+                peak = float(phot.max_candela)
+                values = phot.to_table(n_t, n_p).values
+                tables.append(values / peak if peak > 0 else values * 0.0)
+            data = np.stack(tables).astype(np.float32)
+            self.ies = self._keep(
+                self.ctx.texture_array((n_t, n_p, len(tables)), 1, data.tobytes(), dtype="f4")
+            )
+            self.ies.filter = (self.ctx.LINEAR, self.ctx.LINEAR)
+            self.ies.repeat_x = False
+            self.ies.repeat_y = True
+        return self._ies_layers[relpath]
+
+    def update_baked(self, time: float) -> None:
+        """Upload the lightmaps at `time` (blending keyframes) when the time changed."""
+        if self.baked is None or self._baked_time == time:
+            return
+        maps = [self.bundle.lightmap(b, time) for b in self.baked_ids]
+        self.baked.write(np.stack(maps).astype(np.float32).tobytes())
+        self._baked_time = time
+
+    def release(self) -> None:
+        for obj in reversed(self._objects):
+            obj.release()
+        self._objects.clear()
+
+
+# a unit cube as 12 triangles, the proxy over which shells are ray-cast
+_CUBE = np.array(
+    [
+        [x, y, z]
+        for face in (
+            [(-1, -1, -1), (1, -1, -1), (1, 1, -1), (-1, -1, -1), (1, 1, -1), (-1, 1, -1)],
+            [(-1, -1, 1), (1, 1, 1), (1, -1, 1), (-1, -1, 1), (-1, 1, 1), (1, 1, 1)],
+            [(-1, -1, -1), (-1, 1, 1), (-1, 1, -1), (-1, -1, -1), (-1, -1, 1), (-1, 1, 1)],
+            [(1, -1, -1), (1, 1, -1), (1, 1, 1), (1, -1, -1), (1, 1, 1), (1, -1, 1)],
+            [(-1, -1, -1), (1, -1, 1), (1, -1, -1), (-1, -1, -1), (-1, -1, 1), (1, -1, 1)],
+            [(-1, 1, -1), (1, 1, -1), (1, 1, 1), (-1, 1, -1), (1, 1, 1), (-1, 1, 1)],
+        )
+        for (x, y, z) in face
+    ],
+    dtype=np.float32,
+)

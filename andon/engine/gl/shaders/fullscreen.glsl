@@ -1,0 +1,7 @@
+// One triangle that covers the viewport; gl_FragCoord addresses the texels.
+#if defined VERTEX_SHADER
+void main() {
+    vec2 p = vec2((gl_VertexID << 1) & 2, gl_VertexID & 2);
+    gl_Position = vec4(p * 2.0 - 1.0, 0.0, 1.0);
+}
+#endif

@@ -1,0 +1,130 @@
+// The illuminance a light adds at a point (DESIGN.md §1), as andon/engine/reference.py:
+//   E = color · V · I(ω) · max(0, N·ω) / max(d², r²)
+// Seven vec4 per light slot i, positions relative to the frame origin:
+//   0 (position, radius)        1 (color, intensity cd | IES scale)
+//   2 (axis, kind)              3 (basis x, cos inner)      4 (basis y, cos outer)
+//   5 (IES layer | -1, transparency, first shadow tile | -1, shadow kind)
+//   6 (shadow far, spot tan(half fov), -, -)
+// kind: 0 point, 1 spot, 2 emitter. shadow kind: 1 spot tile, 2 cube (6 tiles),
+// 3 dual paraboloid (2 tiles).
+
+#if N_LIGHTS > 0
+uniform vec4 u_lights[N_LIGHTS * 7];
+#if defined HAS_IES
+uniform sampler2DArray u_ies;     // (n_theta, n_psi) per layer, θ ∈ [0, π], ψ ∈ [0, 2π)
+uniform vec2 u_ies_size;
+#endif
+#if defined HAS_SHADOWS
+uniform sampler2DShadow u_shadow; // the atlas of square tiles
+uniform vec4 u_atlas;             // (columns, tile size, atlas width, atlas height)
+
+vec2 tile_uv(float tile, vec2 st) {
+    float cols = u_atlas.x, res = u_atlas.y;
+    vec2 cell = vec2(mod(tile, cols), floor(tile / cols));
+    // keep the 2×2 filter footprint inside the tile
+    vec2 texel = clamp((st * 0.5 + 0.5) * res, vec2(0.5), vec2(res - 0.5));
+    return (cell * res + texel) / u_atlas.zw;
+}
+
+// cube faces: forward, right, up (must match andon/engine/gl/shadows.py CUBE_FACES)
+const vec3 CUBE_F[6] = vec3[6](vec3(1, 0, 0), vec3(-1, 0, 0), vec3(0, 1, 0), vec3(0, -1, 0),
+                               vec3(0, 0, 1), vec3(0, 0, -1));
+const vec3 CUBE_R[6] = vec3[6](vec3(0, 1, 0), vec3(0, -1, 0), vec3(-1, 0, 0), vec3(1, 0, 0),
+                               vec3(1, 0, 0), vec3(1, 0, 0));
+const vec3 CUBE_U[6] = vec3[6](vec3(0, 0, 1), vec3(0, 0, 1), vec3(0, 0, 1), vec3(0, 0, 1),
+                               vec3(0, 1, 0), vec3(0, -1, 0));
+
+float visibility(int i, vec3 p, vec3 n, vec3 lp) {
+    vec4 s = u_lights[i * 7 + 5];
+    vec4 z = u_lights[i * 7 + 6];
+    float dist = length(p - lp);
+    // the size of one shadow texel at this distance sets the normal offset and bias
+    float texel = dist * (s.w == 1.0 ? 2.0 * z.y : (s.w == 2.0 ? 2.0 : 4.0)) / u_atlas.y;
+    vec3 q = p + n * (1.5 * texel);
+    vec3 d = q - lp;
+    float len = length(d);
+    vec3 dir = d / max(len, 1e-30);
+    float ref = (len - 0.5 * texel) / z.x;
+    float tile = s.z;
+    vec2 st;
+    if (s.w == 1.0) {
+        vec3 ax = u_lights[i * 7 + 2].xyz;
+        float fz = max(dot(dir, ax), 1e-6);
+        st = vec2(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz)) / (fz * z.y);
+        if (any(greaterThan(abs(st), vec2(1.0)))) return 0.0;  // outside the spot's map
+    } else if (s.w == 2.0) {
+        vec3 a = abs(dir);
+        int f = a.x >= a.y && a.x >= a.z ? (dir.x >= 0.0 ? 0 : 1)
+              : (a.y >= a.z ? (dir.y >= 0.0 ? 2 : 3) : (dir.z >= 0.0 ? 4 : 5));
+        float fz = dot(dir, CUBE_F[f]);
+        st = vec2(dot(dir, CUBE_R[f]), dot(dir, CUBE_U[f])) / fz;
+        tile += float(f);
+    } else {
+        vec3 ax = u_lights[i * 7 + 2].xyz;
+        vec3 bx = u_lights[i * 7 + 3].xyz;
+        vec3 by = u_lights[i * 7 + 4].xyz;
+        float fz = dot(dir, ax);
+        if (fz < 0.0) { tile += 1.0; fz = -fz; by = -by; }
+        st = vec2(dot(dir, bx), dot(dir, by)) / (1.0 + fz);
+    }
+    return texture(u_shadow, vec3(tile_uv(tile, st), clamp(ref, 0.0, 1.0)));
+}
+#endif
+
+float light_intensity(int i, vec3 dir) {
+    vec4 c = u_lights[i * 7 + 1];
+    vec4 a = u_lights[i * 7 + 2];
+    float intensity = c.w;
+#if defined HAS_IES
+    float layer = u_lights[i * 7 + 5].x;
+    if (layer >= 0.0) {
+        vec3 local = vec3(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz),
+                          dot(dir, a.xyz));
+        float theta = acos(clamp(local.z, -1.0, 1.0));
+        float psi = atan(local.y, local.x);
+        vec2 uv = vec2((theta / 3.14159265358979 * (u_ies_size.x - 1.0) + 0.5) / u_ies_size.x,
+                       psi / 6.28318530717959 + 0.5 / u_ies_size.y);
+        intensity *= texture(u_ies, vec3(uv, layer)).r;
+    }
+#endif
+    if (a.w == 1.0) {  // spot cone: smoothstep in cos α between the outer and inner cones
+        float cos_in = u_lights[i * 7 + 3].w, cos_out = u_lights[i * 7 + 4].w;
+        float ca = dot(dir, a.xyz);
+        if (cos_in - cos_out > 1e-12) {
+            float x = clamp((ca - cos_out) / (cos_in - cos_out), 0.0, 1.0);
+            intensity *= x * x * (3.0 - 2.0 * x);
+        } else {
+            intensity *= ca >= cos_out ? 1.0 : 0.0;
+        }
+    }
+    return intensity;
+}
+
+// Σ over lights at p (relative to the frame origin) with unit normal n; `own` is the light
+// slot whose shell this pixel is (-1 otherwise): lit from inside, unshadowed, full I.
+vec3 lights_illuminance(vec3 p, vec3 n, int own) {
+    vec3 sum = vec3(0.0);
+    for (int i = 0; i < N_LIGHTS; ++i) {
+        vec4 pr = u_lights[i * 7];
+        vec3 v = pr.xyz - p;
+        float d2 = dot(v, v);
+        float d = sqrt(d2);
+        bool inside = i == own;
+        vec3 nn = inside ? -n : n;
+        vec3 w = d > 0.0 ? v / d : nn;
+        float cosi = dot(nn, w);
+        if (cosi <= 0.0) continue;
+        float e = light_intensity(i, -w) * cosi / max(d2, pr.w * pr.w);
+        if (e <= 0.0) continue;
+        vec4 s = u_lights[i * 7 + 5];
+        if (!inside) {
+            if (u_lights[i * 7 + 2].w == 2.0) e *= s.y;
+#if defined HAS_SHADOWS
+            if (s.z >= 0.0 && d > pr.w) e *= visibility(i, p, n, pr.xyz);
+#endif
+        }
+        sum += e * u_lights[i * 7 + 1].rgb;
+    }
+    return sum;
+}
+#endif

@@ -1,0 +1,50 @@
+// Emitter shells: an exact sphere per emitter, ray-cast in the fragment shader over a
+// proxy cube, so its silhouette, normal and depth match the float64 reference's analytic
+// sphere. Writes the same G-buffer as gbuffer.glsl with layer 3.
+
+#if defined VERTEX_SHADER
+in vec3 in_corner;            // unit cube corner in [-1, 1]^3
+uniform vec4 u_sphere;        // centre relative to the frame origin, radius
+uniform mat4 u_clip_from_origin;
+
+out vec3 v_position;
+
+void main() {
+    // a cube of half-size 1.01·R encloses the sphere: every pixel it covers is a candidate
+    v_position = u_sphere.xyz + in_corner * u_sphere.w * 1.01;
+    gl_Position = u_clip_from_origin * vec4(v_position, 1.0);
+}
+#endif
+
+#if defined FRAGMENT_SHADER
+in vec3 v_position;
+uniform vec4 u_sphere;
+uniform vec3 u_eye;           // camera position relative to the frame origin
+uniform vec3 u_forward;       // camera +z (optical axis), world axes
+uniform vec2 u_depth;         // (near, far) of the projection
+uniform float u_material;
+uniform float u_slot;         // the emitter's light slot
+
+layout(location = 0) out vec4 g_position;
+layout(location = 1) out vec4 g_normal;
+layout(location = 2) out vec4 g_extra;
+
+void main() {
+    vec3 d = normalize(v_position - u_eye);
+    vec3 c = u_sphere.xyz - u_eye;
+    float b = dot(d, c);
+    float disc = b * b - (dot(c, c) - u_sphere.w * u_sphere.w);
+    if (disc < 0.0) discard;
+    float root = sqrt(disc);
+    float t = b - root > 0.0 ? b - root : b + root;
+    if (t <= 0.0) discard;
+    vec3 p = u_eye + t * d;
+    float z = dot(p - u_eye, u_forward);
+    float n = u_depth.x, f = u_depth.y;
+    float ndc = (f + n) / (f - n) - 2.0 * f * n / ((f - n) * z);
+    gl_FragDepth = clamp(0.5 * ndc + 0.5, 0.0, 1.0);
+    g_position = vec4(p, 3.0);
+    g_normal = vec4(normalize(p - u_sphere.xyz), u_material);
+    g_extra = vec4(0.0, 0.0, u_slot, 0.0);
+}
+#endif

@@ -1,0 +1,227 @@
+"""Shadow maps in one depth atlas of square tiles, cached per light.
+
+A spot takes one perspective tile covering its outer cone; a point light or an emitter takes
+six tiles of a cube map (one per face, 90° each) or two dual-paraboloid tiles. Each texel
+stores the distance from the light to the nearest occluder over the tile's far distance, so
+every kind is compared the same way, with hardware 2×2 filtering (one `sampler2DShadow`
+fetch). Tiles are rendered relative to the scene anchor and re-rendered only when their
+light's position, aim or cone changed: a still light costs nothing per frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from andon.engine.geometry import photometric_frame
+from andon.engine.gl.scene_gpu import GpuSettings, SceneGpu
+from andon.engine.gl.shaders import build_program
+from andon.engine.lighting import Emitter, PointLight, SpotLight
+
+AnyLight = PointLight | SpotLight | Emitter
+
+# forward, right, up of the six cube faces (lights.glsl CUBE_F, CUBE_R, CUBE_U)
+CUBE_FACES = (
+    ((1, 0, 0), (0, 1, 0), (0, 0, 1)),
+    ((-1, 0, 0), (0, -1, 0), (0, 0, 1)),
+    ((0, 1, 0), (-1, 0, 0), (0, 0, 1)),
+    ((0, -1, 0), (1, 0, 0), (0, 0, 1)),
+    ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
+    ((0, 0, -1), (1, 0, 0), (0, -1, 0)),
+)
+SHADOW_SPOT, SHADOW_CUBE, SHADOW_PARABOLOID = 1, 2, 3
+# the spot's map covers its outer cone plus this margin, so the cone edge is never clamped
+SPOT_MARGIN_DEG = 2.0
+
+
+@dataclass(frozen=True)
+class ShadowSlot:
+    """Where a light's shadow lives: its first tile, kind, far distance (m) and, for a
+    spot, tan of the map's half field of view."""
+
+    first_tile: int
+    kind: int
+    far: float
+    tan_half: float
+
+
+def _perspective(tan_half: float, near: float, far: float) -> NDArray[np.float64]:
+    return np.array(
+        [
+            [1.0 / tan_half, 0.0, 0.0, 0.0],
+            [0.0, 1.0 / tan_half, 0.0, 0.0],
+            [0.0, 0.0, (far + near) / (far - near), -2.0 * far * near / (far - near)],
+            [0.0, 0.0, 1.0, 0.0],
+        ]
+    )
+
+
+def _view(rows: NDArray[np.float64], eye: NDArray[np.float64]) -> NDArray[np.float64]:
+    m = np.eye(4)
+    m[:3, :3] = rows
+    m[:3, 3] = -rows @ eye
+    return m
+
+
+class ShadowAtlas:
+    """The depth atlas and the per-light cache. Owned by the engine on its GL thread."""
+
+    def __init__(self, ctx: Any, gpu: SceneGpu, settings: GpuSettings) -> None:
+        self.ctx = ctx
+        self.gpu = gpu
+        self.settings = settings
+        self.res = settings.shadow_resolution
+        self.texture: Any = None
+        self.fbo: Any = None
+        self.cols = 0
+        self.rows = 0
+        # what each tile holds now: (light key, face) — a light is cached when its tiles
+        # still hold its key, whatever other lights were drawn since
+        self._content: list[tuple[Any, int] | None] = []
+        self._programs: dict[bool, tuple[Any, Any]] = {}
+        self.renders = 0  # tiles rendered since creation (tests and the bench read it)
+
+    def _program(self, paraboloid: bool) -> tuple[Any, Any]:
+        if paraboloid not in self._programs:
+            prog = build_program(self.ctx, "shadow.glsl", {"PARABOLOID": paraboloid})
+            vbo = self.gpu.paraboloid_vbo() if paraboloid else self.gpu.shadow_vbo
+            vao = self.ctx.vertex_array(prog, [(vbo, "3f", "in_position")])
+            self._programs[paraboloid] = (prog, vao)
+        return self._programs[paraboloid]
+
+    def _tiles(self, light: AnyLight) -> int:
+        if isinstance(light, SpotLight):
+            return 1
+        return 6 if self.settings.shadow_kind == "cube" else 2
+
+    def _ensure(self, tiles: int) -> bool:
+        """Make the atlas hold `tiles`; True when it was (re)allocated."""
+        if self.texture is not None and self.cols * self.rows >= tiles:
+            return False
+        cols = max(1, math.ceil(math.sqrt(tiles)))
+        rows = max(1, math.ceil(tiles / cols))
+        if self.texture is not None:
+            self.fbo.release()
+            self.texture.release()
+        self.texture = self.ctx.depth_texture((cols * self.res, rows * self.res))
+        self.texture.compare_func = "<="
+        self.texture.filter = (self.ctx.LINEAR, self.ctx.LINEAR)
+        self.texture.repeat_x = self.texture.repeat_y = False
+        self.fbo = self.ctx.framebuffer(depth_attachment=self.texture)
+        self.cols, self.rows = cols, rows
+        self._content = [None] * (cols * rows)
+        return True
+
+    @property
+    def atlas_uniform(self) -> tuple[float, float, float, float]:
+        return (
+            float(self.cols),
+            float(self.res),
+            float(self.cols * self.res),
+            float(self.rows * self.res),
+        )
+
+    def update(self, lights: list[AnyLight]) -> dict[str, ShadowSlot]:
+        """Slots for every shadow-casting light, re-rendering only lights that changed."""
+        need = sum(self._tiles(light) for light in lights)
+        if need == 0:
+            return {}
+        self._ensure(need)
+        slots: dict[str, ShadowSlot] = {}
+        tile = 0
+        for light in lights:
+            key = self._key(light)
+            n = self._tiles(light)
+            held = self._content[tile : tile + n]
+            if held == [(key, k) for k in range(n)]:
+                slots[light.id] = self._slot(light, tile)
+            else:
+                slots[light.id] = self._render(light, tile)
+                self._content[tile : tile + n] = [(key, k) for k in range(n)]
+            tile += n
+        return slots
+
+    def _key(self, light: AnyLight) -> tuple[Any, ...]:
+        cone = light.outer_angle if isinstance(light, SpotLight) else None
+        return (
+            self.settings.shadow_kind,
+            light.kind,
+            light.position,
+            light.direction,
+            light.roll,
+            light.radius,
+            cone,
+        )
+
+    def _slot(self, light: AnyLight, first_tile: int) -> ShadowSlot:
+        far = self._far(np.asarray(light.position, dtype=np.float64))
+        if isinstance(light, SpotLight):
+            tan_half = math.tan(math.radians(min(light.outer_angle + SPOT_MARGIN_DEG, 89.0)))
+            return ShadowSlot(first_tile, SHADOW_SPOT, far, tan_half)
+        kind = SHADOW_CUBE if self.settings.shadow_kind == "cube" else SHADOW_PARABOLOID
+        return ShadowSlot(first_tile, kind, far, 1.0)
+
+    def _far(self, lp: NDArray[np.float64]) -> float:
+        lo, hi = self.gpu.bbox
+        corners = np.array(
+            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+        )
+        return float(np.linalg.norm(corners - lp, axis=1).max()) * 1.01 + 1e-6
+
+    def _render(self, light: AnyLight, first_tile: int) -> ShadowSlot:
+        anchor = self.gpu.anchor
+        lp = np.asarray(light.position, dtype=np.float64)
+        far = self._far(lp)
+        near = max(light.radius, far * 1e-6)
+        basis = photometric_frame(light.direction, light.roll)
+        rel = lp - anchor
+        self.fbo.use()
+        self.ctx.enable(self.ctx.DEPTH_TEST)
+        self.ctx.disable(self.ctx.CULL_FACE)
+        slot = self._slot(light, first_tile)
+        views: list[tuple[NDArray[np.float64], NDArray[np.float64] | None]]
+        if slot.kind == SHADOW_SPOT:
+            views = [(basis.T, _perspective(slot.tan_half, near, far))]
+        elif slot.kind == SHADOW_CUBE:
+            views = [
+                (np.array([r, u, f], dtype=np.float64), _perspective(1.0, near, far))
+                for f, r, u in CUBE_FACES
+            ]
+        else:
+            bx, by, ax = basis[:, 0], basis[:, 1], basis[:, 2]
+            views = [(np.array([bx, by, ax]), None), (np.array([bx, -by, -ax]), None)]
+        prog, vao = self._program(slot.kind == SHADOW_PARABOLOID)
+        prog["u_anchor_to_origin"].value = (0.0, 0.0, 0.0)
+        prog["u_light"].value = tuple(rel.astype(np.float32))
+        prog["u_far"].value = far
+        if "u_axis" in prog:
+            prog["u_axis"].value = (0.0, 0.0, 1.0)
+        for k, (rows, proj) in enumerate(views):
+            t = first_tile + k
+            vp = ((t % self.cols) * self.res, (t // self.cols) * self.res, self.res, self.res)
+            self.fbo.viewport = vp
+            self.fbo.clear(depth=1.0, viewport=vp)
+            if proj is None:
+                prog["u_basis_x"].value = tuple(rows[0])
+                prog["u_basis_y"].value = tuple(rows[1])
+                prog["u_axis"].value = tuple(rows[2])
+            else:
+                clip = proj @ _view(rows, rel)
+                prog["u_clip_from_origin"].write(clip.T.astype(np.float32).tobytes())
+            vao.render()
+            self.renders += 1
+        return slot
+
+    def release(self) -> None:
+        for prog, vao in self._programs.values():
+            vao.release()
+            prog.release()
+        self._programs.clear()
+        if self.texture is not None:
+            self.fbo.release()
+            self.texture.release()
+            self.texture = None

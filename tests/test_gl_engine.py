@@ -1,0 +1,439 @@
+"""The GL engine held to the float64 reference on llvmpipe (or a GPU), with stated
+tolerances: at least 99.9 % of pixels within one code value, and every pixel further off
+explained as a geometric edge or a shadow-map edge (`andon.engine.agreement`)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from andon.engine.agreement import compare
+from andon.engine.bundle import load_bundle
+from andon.engine.geometry import Intrinsics, Pose, look_at
+from andon.engine.gl import GlContext, GlEngine, GpuSettings
+from andon.engine.lighting import (
+    BakedLightState,
+    Emitter,
+    Glare,
+    LightingState,
+    PointLight,
+    SpotLight,
+)
+from andon.engine.reference import ReferenceRelighter, View
+from tests.conftest import BundleMaker, box, linear_material, plane
+
+INTR = Intrinsics(fx=70.0, fy=70.0, cx=47.5, cy=35.5, width=96, height=72)
+DOWN = look_at([0.0, -0.5, 3.0], [0.0, 0.0, 0.0], up=[0.0, 1.0, 0.0])
+
+
+@pytest.fixture(scope="module")
+def gl() -> Iterator[GlContext]:
+    """One context for the module; a machine without one fails here (never skips)."""
+    with GlContext() as context:
+        assert context.ctx.error == "GL_NO_ERROR"
+        yield context
+
+
+@pytest.fixture(autouse=True)
+def _gl_errors(gl: GlContext) -> Iterator[None]:
+    assert gl.ctx.error == "GL_NO_ERROR"
+    yield
+    assert gl.ctx.error == "GL_NO_ERROR"
+
+
+def run_both(
+    gl: GlContext,
+    scene: Path,
+    state: LightingState,
+    poses: list[Pose] | None = None,
+    intr: Intrinsics = INTR,
+    settings: GpuSettings | None = None,
+    image: np.ndarray | None = None,
+) -> list[tuple[np.ndarray, object, View]]:
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    poses = poses or [DOWN]
+    views = []
+    for p in poses:
+        img = image if image is not None else np.full((intr.height, intr.width, 3), 90, np.uint8)
+        views.append(View(img, intr, p))
+    with GlEngine(bundle, settings, context=gl) as engine:
+        out = engine.relight(views, state)
+    refs = ref.relight(views, state)
+    return [(o, compare(o, r, v, state, ref), v) for o, r, v in zip(out, refs, views, strict=True)]
+
+
+def assert_agrees(results: list[tuple[np.ndarray, object, View]], within: float = 0.999) -> None:
+    for _, a, _ in results:
+        assert a.unexplained == 0, a  # type: ignore[attr-defined]
+        assert a.within_1 >= within or a.off_pixels <= 2, a  # type: ignore[attr-defined]
+        assert a.interior_max <= 1, a  # type: ignore[attr-defined]
+
+
+def test_every_shader_variant_compiles(gl: GlContext) -> None:
+    from andon.engine.gl.shaders import SHADER_DIR, build_program
+
+    flags = ["HAS_TABLE", "HAS_IES", "HAS_SHADOWS", "GLARE"]
+    base = {"N_LIGHTS": 2, "N_MAT": 3, "N_CG": 1, "N_BAKED": 1, "N_CACHED": 0, "LUT_SIZE": 64}
+    for k in range(len(flags) + 1):
+        defines = dict(base, **{f: True for f in flags[:k]})
+        build_program(gl.ctx, "relight.glsl", defines).release()
+    build_program(gl.ctx, "relight.glsl", dict(base, N_LIGHTS=0, N_CG=0, N_BAKED=0)).release()
+    for name in ("gbuffer.glsl", "shell.glsl", "downsample.glsl"):
+        build_program(gl.ctx, name).release()
+    build_program(gl.ctx, "shadow.glsl", {"PARABOLOID": True}).release()
+    build_program(gl.ctx, "shadow.glsl").release()
+    build_program(gl.ctx, "glare.glsl", {"TAPS": 5}).release()
+    build_program(gl.ctx, "glare.glsl", {"TAPS": 1, "COMPOSITE": True}).release()
+    assert {p.name for p in SHADER_DIR.glob("*.glsl")} >= {"relight.glsl", "lights.glsl"}
+
+
+def test_shader_errors_name_the_file(gl: GlContext) -> None:
+    from andon.engine.gl.context import GlError
+    from andon.engine.gl.shaders import build_program
+
+    with pytest.raises(
+        GlError,
+        match=r"(?s)relight.glsl .*N_MAT.*files: 0 = relight.glsl, 1 = fullscreen.glsl, "
+        r"2 = response.glsl",
+    ):
+        build_program(gl.ctx, "relight.glsl", {"N_LIGHTS": 1})  # N_MAT missing
+
+
+def test_rasterised_pixels_land_within_0_1_px_of_cv2_project_points(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    scene = make_bundle({"floor.ply": plane(20.0), "wall.ply": box((-1, 1, 0), (1, 1.2, 2))})
+    rng = np.random.default_rng(5)
+    bundle = load_bundle(scene)
+    with GlEngine(bundle, context=gl) as engine:
+        for _ in range(5):
+            intr = Intrinsics(
+                float(rng.uniform(50, 120)),
+                float(rng.uniform(50, 120)),
+                float(rng.uniform(20, 70)),
+                float(rng.uniform(15, 50)),
+                96,
+                72,
+            )
+            pose = look_at(rng.uniform([-2, -4, 1], [2, -2, 3]), rng.uniform([-1, 0, 0], [1, 1, 1]))
+            img = np.zeros((72, 96, 3), np.uint8)
+            engine.relight([View(img, intr, pose)], LightingState())
+            target = next(iter(engine._targets.values()))
+            g0 = np.frombuffer(target["g"][0].read(), dtype=np.float32).reshape(72, 96, 4)
+            hit = g0[..., 3] > 0
+            world = g0[..., :3][hit].astype(np.float64) + pose.position
+            view = pose.inverse_matrix()
+            rvec, _ = cv2.Rodrigues(view[:3, :3])
+            uv, _ = cv2.projectPoints(world, rvec, view[:3, 3], intr.matrix, None)
+            vv, uu = np.nonzero(hit)
+            err = np.abs(uv[:, 0, :] - np.column_stack([uu, vv]))
+            assert hit.sum() > 1000
+            assert err.max() < 0.1
+
+
+def test_point_spot_and_tone_agree(gl: GlContext, make_bundle: BundleMaker) -> None:
+    mats = [linear_material("m", 0.6, 5.0), linear_material("bg", 1.5)]
+    scene = make_bundle({"floor.ply": plane(6.0)}, materials=mats)
+    state = LightingState(
+        lights=(
+            PointLight(id="p", position=(0.4, 0.2, 1.0), intensity=60.0, color=(1, 0.7, 0.4)),
+            SpotLight(
+                id="s",
+                position=(-0.5, 0.0, 1.5),
+                direction=(0.2, 0.1, -1),
+                intensity=300,
+                inner_angle=10,
+                outer_angle=25,
+            ),
+        ),
+        tone=(0.5, 0.6, 0.7),
+    )
+    assert_agrees(run_both(gl, scene, state))
+
+
+def test_table_and_power_materials_agree(gl: GlContext, make_bundle: BundleMaker) -> None:
+    table = {"kind": "table", "lux": [0, 20, 50, 120, 400], "code": [3, 60, 110, 180, 250]}
+    power = {"kind": "power", "scale": 18.0, "exponent": 0.45, "offset": 2.0}
+    mats = [
+        {"id": "m", "response": {"r": table, "g": power, "b": table}},
+        {"id": "bg", "response": {"r": power, "g": table, "b": power}},
+    ]
+    scene = make_bundle({"floor.ply": plane(3.0)}, materials=mats)
+    state = LightingState(
+        lights=(PointLight(id="p", position=(0, 0, 0.8), intensity=40.0),), tone=(0.4, 0.4, 0.4)
+    )
+    rng = np.random.default_rng(2)
+    image = rng.integers(0, 256, (INTR.height, INTR.width, 3), dtype=np.uint8)
+    assert_agrees(run_both(gl, scene, state, image=image))
+
+
+def test_emitter_shell_and_glare_agree(gl: GlContext, make_bundle: BundleMaker) -> None:
+    mats = [linear_material("m"), linear_material("bg"), linear_material("emitter", 0.02)]
+    scene = make_bundle({"floor.ply": plane(6.0)}, materials=mats)
+    for sigma, max_sigma in ((0.0, 3.0), (1.5, 30.0), (1.5, 3.0)):
+        state = LightingState(
+            lights=(
+                Emitter(
+                    id="e",
+                    position=(0.1, 0.1, 0.8),
+                    intensity=20.0,
+                    shell_radius=0.15,
+                    transparency=0.4,
+                    shadows=False,
+                ),
+            ),
+            glare=Glare(sigma=sigma, strength=0.7),
+        )
+        results = run_both(gl, scene, state, settings=GpuSettings(glare_max_sigma=max_sigma))
+        if max_sigma >= 30.0 or sigma == 0.0:
+            assert_agrees(results)
+        else:
+            # σ = 1.83 px blurred on a half-resolution layer: the documented approximation
+            for _, a, _ in results:
+                assert a.within_1 >= 0.99 and a.max_diff <= 6, a  # type: ignore[attr-defined]
+
+
+def test_ies_light_and_baked_lightmap_agree(
+    gl: GlContext, make_bundle: BundleMaker, shared_data: Path, tmp_path: Path
+) -> None:
+    import shutil
+
+    v, f = plane(4.0)
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
+    scene = make_bundle(
+        {"floor.ply": (v, f)},
+        lightmap_uv="uv.npy",
+        baked_lights=[{"id": "lamp", "lightmap": "lamp.npy"}],
+    )
+    root = scene.parent
+    np.save(root / "uv.npy", uv)
+    yy, xx = np.mgrid[0:16, 0:16]
+    lm = np.stack([xx * 3.0, yy * 2.0, (xx + yy) * 1.0], -1).astype(np.float32)
+    np.save(root / "lamp.npy", lm)
+    shutil.copy(shared_data / "ies" / "luxcore_ASA_15M_R2.ies", root / "asa.ies")
+    state = LightingState(
+        lights=(
+            PointLight(
+                id="ies",
+                position=(0.3, 0.0, 1.0),
+                direction=(0.2, 0.1, -1),
+                roll=30.0,
+                intensity=200.0,
+                ies="asa.ies",
+            ),
+        ),
+        baked={"lamp": BakedLightState(scale=0.8, color=(1.0, 0.5, 0.9))},
+    )
+    assert_agrees(run_both(gl, scene, state))
+
+
+def test_shadows_agree_away_from_shadow_edges(gl: GlContext, make_bundle: BundleMaker) -> None:
+    scene = make_bundle(
+        {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}
+    )
+    for kind in ("cube", "paraboloid"):
+        state = LightingState(
+            lights=(
+                PointLight(id="p", position=(0.1, 0.0, 1.5), intensity=80.0),
+                SpotLight(
+                    id="s",
+                    position=(-1.0, -0.5, 1.8),
+                    direction=(1, 0.5, -1.5),
+                    intensity=200,
+                    outer_angle=40,
+                    inner_angle=30,
+                ),
+            )
+        )
+        assert_agrees(run_both(gl, scene, state, settings=GpuSettings(shadow_kind=kind)), 0.99)
+
+
+@pytest.mark.parametrize("scale", [0.01, 100.0])
+def test_shadow_acne_and_leaks_at_1_cm_and_100_m(
+    gl: GlContext, make_bundle: BundleMaker, scale: float
+) -> None:
+    pv, pf = plane(6.0)
+    bv, bf = box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))
+    scene = make_bundle(
+        {"floor.ply": (pv * scale, pf), "block.ply": (bv * scale, bf)}, folder=f"s{scale}"
+    )
+    cam = look_at(np.array([0.0, -0.5, 3.0]) * scale, [0.0, 0.0, 0.0], up=[0, 1, 0])
+    light = PointLight(
+        id="p",
+        position=tuple(np.array([0.3, 0.1, 1.5]) * scale),
+        intensity=80.0 * scale * scale,
+        radius=1e-4,
+    )
+    assert_agrees(run_both(gl, scene, LightingState(lights=(light,)), poses=[cam]), 0.99)
+
+
+def test_scene_10_km_from_origin_agrees(gl: GlContext, make_bundle: BundleMaker) -> None:
+    off = np.array([10_000.0, -10_000.0, 0.0])
+    pv, pf = plane(6.0)
+    bv, bf = box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))
+    scene = make_bundle({"floor.ply": (pv + off, pf), "block.ply": (bv + off, bf)})
+    cam = Pose.from_values(DOWN.position + off, DOWN.quaternion)
+    light = PointLight(id="p", position=tuple(np.array([0.3, 0.1, 1.5]) + off), intensity=80.0)
+    assert_agrees(run_both(gl, scene, LightingState(lights=(light,)), poses=[cam]), 0.99)
+
+
+def test_hard_cases_stay_finite_and_agree(gl: GlContext, make_bundle: BundleMaker) -> None:
+    scene = make_bundle({"floor.ply": plane(6.0)})
+    cases = [
+        PointLight(id="on", position=(0.0, 0.0, 0.0), intensity=5.0, radius=0.01),
+        PointLight(id="inside", position=(0.2, 0.0, 0.004), intensity=5.0, radius=0.01),
+        PointLight(id="plane", position=(3.0, 0.0, 0.0), intensity=1e3),
+        PointLight(id="below", position=(0.0, 0.0, -1.0), intensity=1e3),
+        PointLight(id="tiny", position=(0.0, 0.0, 1.0), intensity=1e-6),
+        PointLight(id="huge", position=(0.0, 0.0, 1.0), intensity=1e9),
+    ]
+    img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    img[:, : INTR.width // 2] = 255  # saturated and black input pixels
+    for light in cases:
+        results = run_both(gl, scene, LightingState(lights=(light,)), image=img)
+        for out, _, _ in results:
+            assert out.dtype == np.uint8
+        assert_agrees(results)
+
+
+def test_stereo_pair_in_one_submission_matches_single_views(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    scene = make_bundle(
+        {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}
+    )
+    left = look_at([-0.032, -0.5, 3.0], [-0.032, 0.0, 0.0], up=[0, 1, 0])
+    right = look_at([0.032, -0.5, 3.0], [0.032, 0.0, 0.0], up=[0, 1, 0])
+    state = LightingState(
+        lights=(
+            PointLight(id="p", position=(0.1, 0.0, 1.5), intensity=80.0),
+            Emitter(id="e", position=(0.5, 0.3, 0.8), intensity=9.0, shell_material="m"),
+        )
+    )
+    bundle = load_bundle(scene)
+    img = np.full((INTR.height, INTR.width, 3), 70, np.uint8)
+    with GlEngine(bundle, context=gl) as engine:
+        pair = engine.relight([View(img, INTR, left), View(img, INTR, right)], state)
+        single = [engine.relight([View(img, INTR, p)], state)[0] for p in (left, right)]
+    for a, b in zip(pair, single, strict=True):
+        assert np.abs(a.astype(int) - b.astype(int)).max() <= 1
+
+
+def test_still_lights_reuse_their_shadow_tiles(gl: GlContext, make_bundle: BundleMaker) -> None:
+    scene = make_bundle(
+        {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}
+    )
+    bundle = load_bundle(scene)
+    img = np.zeros((INTR.height, INTR.width, 3), np.uint8)
+    point = PointLight(id="p", position=(0.1, 0.0, 1.5), intensity=80.0)
+    spot = SpotLight(id="s", position=(-1.0, 0.0, 1.5), direction=(1, 0, -1), intensity=90.0)
+    with GlEngine(bundle, context=gl) as engine:
+        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot)))
+        assert engine.stats.shadow_tiles_rendered == 7  # a cube map and a spot tile
+        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=1))
+        assert engine.stats.shadow_tiles_rendered == 0
+        moved = spot.model_copy(update={"position": (-1.0, 0.1, 1.5)})
+        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, moved), version=2))
+        assert engine.stats.shadow_tiles_rendered == 1
+        assert engine.stats.variant["HAS_SHADOWS"] is True
+        engine.relight(
+            [View(img, INTR, DOWN)],
+            LightingState(lights=(point.model_copy(update={"shadows": False}),)),
+        )
+        assert engine.stats.variant["HAS_SHADOWS"] is False
+        assert engine.stats.glare is False
+
+
+def test_culled_lights_provably_change_nothing(gl: GlContext, make_bundle: BundleMaker) -> None:
+    mats = [linear_material("m", 2.0), linear_material("bg", 2.0)]
+    scene = make_bundle({"floor.ply": plane(6.0)}, materials=mats)
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    img = np.full((INTR.height, INTR.width, 3), 100, np.uint8)
+    base = PointLight(id="base", position=(0.0, 0.0, 1.0), intensity=20.0)
+    rng = np.random.default_rng(9)
+    culled = 0
+    with GlEngine(bundle, context=gl) as engine:
+        for k in range(12):
+            extra = PointLight(
+                id="x",
+                position=tuple(rng.uniform([-20, -20, 0.5], [20, 20, 20])),
+                intensity=float(10 ** rng.uniform(-3, 1.5)),
+            )
+            with_extra = LightingState(lights=(base, extra))
+            engine.relight([View(img, INTR, DOWN)], with_extra)
+            if engine.stats.lights_culled:
+                culled += 1
+                a = ref.relight_view(View(img, INTR, DOWN), with_extra).codes
+                b = ref.relight_view(View(img, INTR, DOWN), LightingState(lights=(base,))).codes
+                assert np.abs(a - b).max() < 0.5, k
+    assert culled >= 3  # the random draw culls some; each culled one changes < ½ code
+
+
+def test_demo_scene_agrees_for_both_eyes(gl: GlContext, tmp_path: Path) -> None:
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    ref = ReferenceRelighter(bundle)
+    rig = bundle.scene.rig("hmd")
+    path = bundle.scene.camera_paths[0]
+    with GlEngine(bundle, context=gl) as engine:
+        for t in (0.0, 2.0):
+            poses = view_poses(rig, path_pose(path, t))
+            intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+            views = [View(ref.capture(intr, p), intr, p) for p in poses]
+            state = demo_state(t)
+            out = engine.relight(views, state)
+            for o, r, v in zip(out, ref.relight(views, state), views, strict=True):
+                a = compare(o, r, v, state, ref)
+                assert a.unexplained <= 0.0005 * o.shape[0] * o.shape[1], a
+                assert a.interior_within_1 >= 0.999, a
+
+
+def test_close_is_idempotent_and_thread_checked(gl: GlContext, make_bundle: BundleMaker) -> None:
+    import threading
+
+    from andon.engine.gl.context import GlError
+
+    bundle = load_bundle(make_bundle({"floor.ply": plane(2.0)}))
+    engine = GlEngine(bundle, context=gl)
+    errors: list[BaseException] = []
+
+    def other() -> None:
+        try:
+            engine.relight([View(np.zeros((72, 96, 3), np.uint8), INTR, DOWN)], LightingState())
+        except GlError as exc:
+            errors.append(exc)
+
+    th = threading.Thread(target=other)
+    th.start()
+    th.join()
+    assert len(errors) == 1 and "does not own it" in str(errors[0])
+    engine.close()
+    engine.close()
+    with pytest.raises(RuntimeError, match="closed"):
+        engine.relight([], LightingState())
+
+
+def test_gl_info_command_reports_the_context() -> None:
+    import json
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    result = subprocess.run(
+        [sys.executable, "-m", "andon", "gl-info", "--json"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert result.returncode == 0, result.stderr
+    info = json.loads(result.stdout)
+    assert info["version_code"] >= 330 and info["renderer"]
+    assert info["max_texture_size"] >= 4096
