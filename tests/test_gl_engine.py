@@ -382,7 +382,8 @@ def test_demo_scene_agrees_for_both_eyes(gl: GlContext, tmp_path: Path) -> None:
     ref = ReferenceRelighter(bundle)
     rig = bundle.scene.rig("hmd")
     path = bundle.scene.camera_paths[0]
-    with GlEngine(bundle, context=gl) as engine:
+    # the exact per-pixel path; the illuminance map's own error is tested below
+    with GlEngine(bundle, GpuSettings(illum_map=False), context=gl) as engine:
         for t in (0.0, 2.0):
             poses = view_poses(rig, path_pose(path, t))
             intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
@@ -437,3 +438,56 @@ def test_gl_info_command_reports_the_context() -> None:
     info = json.loads(result.stdout)
     assert info["version_code"] >= 330 and info["renderer"]
     assert info["max_texture_size"] >= 4096
+
+
+def test_illuminance_map_serves_still_lights_and_moving_ones_per_pixel(
+    gl: GlContext, tmp_path: Path
+) -> None:
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    rig = bundle.scene.rig("hmd")
+    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    ref = ReferenceRelighter(bundle)
+    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    exact = GlEngine(bundle, GpuSettings(illum_map=False), context=gl)
+    cached = GlEngine(bundle, GpuSettings(illum_map_resolution=1024), context=gl)
+    with exact, cached:
+        for k, t in enumerate((1.0, 1.1, 1.2, 1.3)):  # the fairy moves, the rest stand still
+            state = demo_state(t, version=k)
+            fast = cached.relight(views, state)
+            stats = cached.stats
+            slow = exact.relight(views, state)
+        assert stats.lights_cached == 2  # the spot and the downlight, not the moving fairy
+        assert stats.illum_map_renders == 0  # still lights are not rendered again
+        for a, b in zip(fast, slow, strict=True):
+            d = np.abs(a.astype(int) - b.astype(int)).max(-1)
+            # 1024² texels (~7 mm) blur shadow and cone edges, at 160×120 mostly the lattice's
+            # contact shadows: measured 0.945 of pixels within 1 code value
+            assert (d <= 1).mean() >= 0.93 and d.mean() < 0.6
+        moved = demo_state(1.4, version=9)  # the fairy moves on too
+        spot = moved.light("table-spot").model_copy(update={"intensity": 500.0})
+        lights = tuple(spot if x.id == "table-spot" else x for x in moved.lights)
+        cached.relight(views, moved.model_copy(update={"lights": lights}))
+        assert cached.stats.lights_cached == 1  # the changed spot went back to per pixel
+
+
+def test_illuminance_map_of_a_smooth_light_matches_per_pixel(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    v, f = plane(4.0)
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
+    scene = make_bundle({"floor.ply": (v, f)}, lightmap_uv="uv.npy")
+    np.save(scene.parent / "uv.npy", uv)
+    bundle = load_bundle(scene)
+    state = LightingState(lights=(PointLight(id="p", position=(0.2, 0.1, 1.2), intensity=90.0),))
+    img = np.full((INTR.height, INTR.width, 3), 60, np.uint8)
+    view = View(img, INTR, DOWN)
+    with GlEngine(bundle, GpuSettings(illum_map_resolution=512), context=gl) as engine:
+        first = engine.relight([view], state)[0]
+        assert engine.stats.lights_cached == 0
+        second = engine.relight([view], state.model_copy(update={"version": 1}))[0]
+        assert engine.stats.lights_cached == 1
+    d = np.abs(first.astype(int) - second.astype(int))
+    assert (d.max(-1) <= 1).mean() >= 0.999 and d.max() <= 2

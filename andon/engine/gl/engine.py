@@ -28,6 +28,7 @@ from andon.engine.errors import InputError
 from andon.engine.geometry import gl_projection, photometric_frame
 from andon.engine.gl.context import GlContext
 from andon.engine.gl.glare_pass import GlarePass
+from andon.engine.gl.illum_map import ILLUM_MAP_STILL_FRAMES, IlluminanceMap
 from andon.engine.gl.scene_gpu import GpuSettings, SceneGpu
 from andon.engine.gl.shaders import build_program
 from andon.engine.gl.shadows import ShadowAtlas
@@ -51,6 +52,8 @@ class FrameStats:
     readback_ms: float = 0.0
     lights_used: int = 0
     lights_culled: int = 0
+    lights_cached: int = 0
+    illum_map_renders: int = 0
     shadow_tiles_rendered: int = 0
     glare: bool = False
     variant: dict[str, Any] = field(default_factory=dict)
@@ -103,6 +106,10 @@ class GlEngine:
         self._relight: dict[tuple[Any, ...], tuple[Any, Any]] = {}
         self._targets: dict[tuple[int, int, bool], dict[str, Any]] = {}
         self._virtual_cg = self._virtual_cg_illuminance()
+        self.illum: IlluminanceMap | None = None
+        if self.settings.illum_map and bundle.surface.uv is not None:
+            self.illum = IlluminanceMap(self.ctx, self.gpu, self.settings.illum_map_resolution)
+        self._still: dict[str, tuple[Any, int]] = {}
         self.stats = FrameStats()
         self._closed = False
 
@@ -206,6 +213,56 @@ class GlEngine:
             )
         return out.astype(np.float32)
 
+    @staticmethod
+    def _light_key(light: AnyLight) -> tuple[Any, ...]:
+        return tuple(light.model_dump(exclude={"enabled"}).items())
+
+    def _cached_lights(
+        self, lights: list[AnyLight], shadow_slots: dict[str, Any], stats: FrameStats
+    ) -> set[str]:
+        """Ids of the lights served from the illuminance map this frame (the rule is in
+        illum_map.py), after bringing the map up to date."""
+        if self.illum is None:
+            return set()
+        still: dict[str, tuple[Any, int]] = {}
+        for light in lights:
+            key = self._light_key(light)
+            prev = self._still.get(light.id)
+            count = prev[1] + 1 if prev is not None and prev[0] == key else 1
+            still[light.id] = (key, count)
+        self._still = still
+        chosen = [(i, k) for i, (k, c) in still.items() if c >= ILLUM_MAP_STILL_FRAMES]
+        by_id = {x.id: x for x in lights}
+        before = self.illum.renders
+
+        def render_one(light_id: str, prog: Any) -> dict[str, Any]:
+            light = by_id[light_id]
+            slots = {light_id: shadow_slots[light_id]} if light_id in shadow_slots else {}
+            defines = {"N_LIGHTS": 1, "HAS_IES": light.ies is not None, "HAS_SHADOWS": bool(slots)}
+            if prog is None:
+                return defines
+            uniforms = self._light_uniforms([light], self.gpu.anchor, slots)
+            prog["u_lights"].write(uniforms.tobytes())
+            unit = 0
+            if light.ies is not None:
+                self.gpu.ies.use(unit)
+                prog["u_ies"].value = unit
+                prog["u_ies_size"].value = (
+                    float(self.settings.ies_theta),
+                    float(self.settings.ies_psi),
+                )
+                unit += 1
+            if slots:
+                self.shadows.texture.use(unit)
+                prog["u_shadow"].value = unit
+                prog["u_atlas"].value = self.shadows.atlas_uniform
+            return defines
+
+        self.illum.update(chosen, render_one)
+        stats.lights_cached = len(chosen)
+        stats.illum_map_renders = self.illum.renders - before
+        return {i for i, _ in chosen}
+
     def _emitters_in_view(self, lights: Sequence[AnyLight], views: Sequence[View]) -> bool:
         """Whether any emitter's sphere can cover a pixel of any view (a conservative test
         against each view's frustum)."""
@@ -267,6 +324,7 @@ class GlEngine:
         before = self.shadows.renders
         shadow_slots = self.shadows.update(shadowed)
         stats.shadow_tiles_rendered = self.shadows.renders - before
+        cached = self._cached_lights(lights, shadow_slots, stats)
         t2 = time.perf_counter()
 
         self._render_gbuffer(views, slot_lights, t, origin, w, h)
@@ -277,7 +335,7 @@ class GlEngine:
             "N_MAT": len(self.scene.materials),
             "N_CG": len(self.scene.cg_objects),
             "N_BAKED": len(self.gpu.baked_ids),
-            "N_CACHED": 0,
+            "N_CACHED": int(bool(cached)),
             "HAS_TABLE": self.gpu.has_table,
             "LUT_SIZE": self.settings.lut_size,
             "HAS_IES": any(x.ies for x in lights),
@@ -286,7 +344,9 @@ class GlEngine:
         }
         stats.variant = defines
         prog, vao = self._relight_program(defines)
-        units = self._bind_relight(prog, t, state, slot_lights, lights, origin, shadow_slots)
+        units = self._bind_relight(
+            prog, t, state, slot_lights, lights, origin, shadow_slots, cached
+        )
         target = t["relit_fbo"] if glare else t["final_fbo"]
         target.use()
         target.viewport = (0, 0, n * w, h)
@@ -382,6 +442,7 @@ class GlEngine:
         lit: list[AnyLight],
         origin: NDArray[np.float64],
         shadow_slots: dict[str, Any],
+        cached: set[str] | None = None,
     ) -> list[int]:
         units: list[int] = []
 
@@ -411,6 +472,8 @@ class GlEngine:
             for i, light in enumerate(slot_lights):
                 if light not in lit:
                     uniforms[i * 7 + 1, 3] = 0.0
+                if cached and light.id in cached:
+                    uniforms[i * 7 + 6, 2] = 1.0
             if "u_lights" in prog:
                 prog["u_lights"].write(uniforms.tobytes())
             shell_e = np.zeros((len(slot_lights), 3), dtype=np.float32)
@@ -431,6 +494,8 @@ class GlEngine:
         if shadow_slots:
             bind("u_shadow", self.shadows.texture)
             prog["u_atlas"].value = self.shadows.atlas_uniform
+        if cached and self.illum is not None:
+            bind("u_cached", self.illum.sum)
         if self.gpu.baked is not None:
             bind("u_baked", self.gpu.baked)
             gains = np.zeros((len(self.gpu.baked_ids), 3), dtype=np.float32)
@@ -476,6 +541,8 @@ class GlEngine:
         self._gbuffer_vao.release()
         self._gbuffer_prog.release()
         self.glare.release()
+        if self.illum is not None:
+            self.illum.release()
         self.shadows.release()
         self.gpu.release()
         if self._own_context:

@@ -35,6 +35,8 @@ class GpuSettings:
     half_float: bool = False
     cull: bool = True
     paraboloid_edge: float = 0.15  # m, tessellation of the geometry for paraboloid maps
+    illum_map: bool = True  # serve still lights from the illuminance map (illum_map.py)
+    illum_map_resolution: int = 512
 
 
 def _unindexed(geom: Geometry, layer: float, anchor: NDArray[np.float64]) -> NDArray[np.float32]:

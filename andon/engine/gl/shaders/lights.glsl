@@ -4,7 +4,7 @@
 //   0 (position, radius)        1 (color, intensity cd | IES scale)
 //   2 (axis, kind)              3 (basis x, cos inner)      4 (basis y, cos outer)
 //   5 (IES layer | -1, transparency, first shadow tile | -1, shadow kind)
-//   6 (shadow far, spot tan(half fov), -, -)
+//   6 (shadow far, spot tan(half fov), 1 if the illuminance map holds it, -)
 // kind: 0 point, 1 spot, 2 emitter. shadow kind: 1 spot tile, 2 cube (6 tiles),
 // 3 dual paraboloid (2 tiles).
 
@@ -102,9 +102,11 @@ float light_intensity(int i, vec3 dir) {
 
 // Σ over lights at p (relative to the frame origin) with unit normal n; `own` is the light
 // slot whose shell this pixel is (-1 otherwise): lit from inside, unshadowed, full I.
-vec3 lights_illuminance(vec3 p, vec3 n, int own) {
+// `skip_cached` leaves out the lights the illuminance map already holds.
+vec3 lights_illuminance(vec3 p, vec3 n, int own, bool skip_cached) {
     vec3 sum = vec3(0.0);
     for (int i = 0; i < N_LIGHTS; ++i) {
+        if (skip_cached && u_lights[i * 7 + 6].z > 0.5) continue;
         vec4 pr = u_lights[i * 7];
         vec3 v = pr.xyz - p;
         float d2 = dot(v, v);

@@ -62,7 +62,7 @@ void main() {
         }
         vec3 delta = vec3(0.0);
 #if N_LIGHTS > 0
-        delta += lights_illuminance(g0.xyz, g1.xyz, layer == 3 ? obj : -1);
+        delta += lights_illuminance(g0.xyz, g1.xyz, layer == 3 ? obj : -1, layer == 1);
 #endif
         if (layer == 1) {
 #if N_BAKED > 0
