@@ -119,11 +119,13 @@ def test_andon_fit_material_imports_neither_gl_nor_web(tmp_path: Path) -> None:
     assert not {"moderngl", "fastapi", "uvicorn", "trimesh", "cv2"} & set(loaded)
 
 
-def test_every_public_engine_name_resolves() -> None:
-    import andon.engine as engine
+@pytest.mark.parametrize("package", ["andon.engine", "andon.client"])
+def test_every_public_name_resolves(package: str) -> None:
+    import importlib
 
-    assert engine.__all__, "andon.engine exports nothing"
-    for name in engine.__all__:
-        assert getattr(engine, name) is not None, name
+    module = importlib.import_module(package)
+    assert module.__all__, f"{package} exports nothing"
+    for name in module.__all__:
+        assert getattr(module, name) is not None, name
     with pytest.raises(AttributeError, match="no attribute 'nope'"):
-        _ = engine.nope
+        _ = module.nope
