@@ -26,6 +26,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "tracker": ("tracker", "read a Polhemus Fastrak and print its records"),
     "serve": ("serve", "run the relighting service"),
     "gl-info": ("gl_info", "report the OpenGL context the engine gets (renderer, limits)"),
+    "bench": ("bench", "speed against error of the engine's settings, with baselines"),
 }
 
 

@@ -78,11 +78,21 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
     from andon.engine.gl.shaders import SHADER_DIR, build_program
 
     flags = ["HAS_TABLE", "HAS_IES", "HAS_SHADOWS", "GLARE"]
-    base = {"N_LIGHTS": 2, "N_MAT": 3, "N_CG": 1, "N_BAKED": 1, "N_CACHED": 0, "LUT_SIZE": 64}
+    base = {
+        "N_LIGHTS": 2,
+        "N_LIVE": 1,
+        "N_MAT": 3,
+        "N_CG": 1,
+        "N_BAKED": 1,
+        "N_CACHED": 1,
+        "LUT_SIZE": 64,
+    }
     for k in range(len(flags) + 1):
         defines = dict(base, **{f: True for f in flags[:k]})
         build_program(gl.ctx, "relight.glsl", defines).release()
-    build_program(gl.ctx, "relight.glsl", dict(base, N_LIGHTS=0, N_CG=0, N_BAKED=0)).release()
+    build_program(
+        gl.ctx, "relight.glsl", dict(base, N_LIGHTS=0, N_LIVE=0, N_CG=0, N_BAKED=0, N_CACHED=0)
+    ).release()
     for name in ("gbuffer.glsl", "shell.glsl", "downsample.glsl"):
         build_program(gl.ctx, name).release()
     build_program(gl.ctx, "shadow.glsl", {"PARABOLOID": True}).release()
@@ -123,8 +133,7 @@ def test_rasterised_pixels_land_within_0_1_px_of_cv2_project_points(
             pose = look_at(rng.uniform([-2, -4, 1], [2, -2, 3]), rng.uniform([-1, 0, 0], [1, 1, 1]))
             img = np.zeros((72, 96, 3), np.uint8)
             engine.relight([View(img, intr, pose)], LightingState())
-            target = next(iter(engine._targets.values()))
-            g0 = np.frombuffer(target["g"][0].read(), dtype=np.float32).reshape(72, 96, 4)
+            g0 = engine.gbuffer()[0]
             hit = g0[..., 3] > 0
             world = g0[..., :3][hit].astype(np.float64) + pose.position
             view = pose.inverse_matrix()

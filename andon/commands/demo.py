@@ -19,6 +19,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fps", type=float, default=2.0, help="frames per second of the path")
     parser.add_argument("--scale", type=float, default=1.0, help="resolution factor (0.05–1)")
     parser.add_argument("--jpeg-quality", type=int, default=90, help="capture JPEG quality")
+    parser.add_argument(
+        "--renderer",
+        choices=("auto", "gl", "reference"),
+        default="auto",
+        help="relight with the GL engine, the float64 reference, or GL when available",
+    )
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
@@ -30,6 +36,7 @@ def run(args: argparse.Namespace) -> int:
     from andon.engine.bundle import load_bundle
     from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
     from andon.engine.reference import ReferenceRelighter, View
+    from andon.engine.renderer import open_renderer
     from andon.progress import Progress
 
     if not 0.05 <= args.scale <= 1.0:
@@ -49,6 +56,7 @@ def run(args: argparse.Namespace) -> int:
     path = scene.camera_paths[0]
     rig = scene.rig(path.rig)
     ref = ReferenceRelighter(bundle)
+    renderer = open_renderer(bundle, args.renderer)
     duration = path.keys[-1].time
     times = [i / args.fps for i in range(int(duration * args.fps) + 1)]
     errors = []
@@ -71,14 +79,13 @@ def run(args: argparse.Namespace) -> int:
                     raise CommandError("JPEG decoding failed")
                 rgb = np.ascontiguousarray(decoded[..., ::-1], dtype=np.uint8)
                 views.append(View(rgb, intr, pose))
-            relit = ref.relight(views, state)
-            for cam, view, result in zip(rig.views, views, relit, strict=True):
+            relit = renderer.relight(views, state)
+            for cam, view, image in zip(rig.views, views, relit, strict=True):
                 truth = ref.ground_truth(view.intrinsics, view.pose, state)
-                errors.append(float(np.abs(result.codes - truth.codes).mean()))
-                cv2.imwrite(
-                    str(frames_dir / f"{i:03d}_{cam.name}_relit.png"), result.image[..., ::-1]
-                )
+                errors.append(float(np.abs(image.astype(np.float64) - truth.codes).mean()))
+                cv2.imwrite(str(frames_dir / f"{i:03d}_{cam.name}_relit.png"), image[..., ::-1])
                 bar.advance()
+    renderer.close()
     summary = {
         "scene": str(scene_path),
         "frames": len(times),
@@ -87,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
             rig.views[0].intrinsics.to_intrinsics().scaled(args.scale).width,
             rig.views[0].intrinsics.to_intrinsics().scaled(args.scale).height,
         ],
-        "renderer": "reference-float64",
+        "renderer": renderer.name,
         "mean_abs_error_vs_truth": float(np.mean(errors)),
         "max_view_mean_abs_error_vs_truth": float(np.max(errors)),
         "seconds": round(time.monotonic() - started, 2),

@@ -104,6 +104,8 @@ class GlEngine:
             self._shell_prog, [(self.gpu.cube, "3f", "in_corner")]
         )
         self._relight: dict[tuple[Any, ...], tuple[Any, Any]] = {}
+        self._relight_named: dict[str, tuple[Any, Any]] = {}
+        self._last_target: dict[str, Any] | None = None
         self._targets: dict[tuple[int, int, bool], dict[str, Any]] = {}
         self._virtual_cg = self._virtual_cg_illuminance()
         self.illum: IlluminanceMap | None = None
@@ -286,6 +288,43 @@ class GlEngine:
                     return True
         return False
 
+    def _sync(self) -> float:
+        if self.settings.profile:
+            self.ctx.finish()
+        return time.perf_counter()
+
+    def null_frame(self, views: Sequence[View]) -> list[NDArray[np.uint8]]:
+        """The null pipeline: upload, one trivial pass and read-back, no relighting (the
+        floor `andon bench` compares the relighting's cost with)."""
+        self.gl.check_thread()
+        (w, h), n = (views[0].intrinsics.width, views[0].intrinsics.height), len(views)
+        t = self._targets_for(n * w, h, False)
+        t["captured"].write(
+            np.ascontiguousarray(np.concatenate([v.image for v in views], 1)).tobytes()
+        )
+        if "copy" not in self._relight_named:
+            prog = build_program(self.ctx, "copy.glsl")
+            self._relight_named["copy"] = (prog, self.ctx.vertex_array(prog, []))
+        prog, vao = self._relight_named["copy"]
+        t["captured"].use(0)
+        prog["u_captured"].value = 0
+        t["final_fbo"].use()
+        t["final_fbo"].viewport = (0, 0, n * w, h)
+        self.ctx.disable(self.ctx.DEPTH_TEST)
+        vao.render(vertices=3)
+        raw = t["final_fbo"].read(components=3, dtype="f1")
+        image = np.frombuffer(raw, dtype=np.uint8).reshape(h, n * w, 3)
+        return [np.ascontiguousarray(image[:, i * w : (i + 1) * w]) for i in range(n)]
+
+    def gbuffer(self) -> list[NDArray[np.float32]]:
+        """The last frame's G-buffer as (h, n·w, 4) float32 arrays: position (relative to the
+        first view) and layer, normal and material, uv and object."""
+        if self._last_target is None:
+            raise RuntimeError("no frame has been relit yet")
+        t = self._last_target
+        w, h = t["g"][0].size
+        return [np.frombuffer(g.read(), dtype=np.float32).reshape(h, w, 4) for g in t["g"]]
+
     def relight(self, views: Sequence[View], state: LightingState) -> list[NDArray[np.uint8]]:
         """Relit (h, w, 3) uint8 RGB images, one per view, against one state snapshot."""
         if self._closed:
@@ -310,28 +349,34 @@ class GlEngine:
         glare = state.glare.strength > 0 and bool(shells) and self._emitters_in_view(shells, views)
         stats.glare = glare
         t = self._targets_for(n * w, h, glare)
+        self._last_target = t
 
         t0 = time.perf_counter()
         captured = np.concatenate([v.image for v in views], axis=1)
         t["captured"].write(np.ascontiguousarray(captured).tobytes())
         self.gpu.update_baked(state.time)
-        t1 = time.perf_counter()
+        t1 = self._sync()
 
         # shells are drawn for every enabled emitter, lit or culled, so their slots must
         # exist: emitters that were culled still get a (dark) slot for their shell
-        slot_lights = lights + [e for e in shells if e not in emitters]
         shadowed = [x for x in lights if x.shadows]
         before = self.shadows.renders
         shadow_slots = self.shadows.update(shadowed)
         stats.shadow_tiles_rendered = self.shadows.renders - before
         cached = self._cached_lights(lights, shadow_slots, stats)
-        t2 = time.perf_counter()
+        # slot order: lights evaluated per pixel first, then those the illuminance map holds
+        # (real surfaces stop before them), then shells of culled emitters (dark, but drawn)
+        live = [x for x in lights if x.id not in cached]
+        slot_lights = live + [x for x in lights if x.id in cached]
+        slot_lights += [e for e in shells if e not in emitters]
+        t2 = self._sync()
 
         self._render_gbuffer(views, slot_lights, t, origin, w, h)
-        t3 = time.perf_counter()
+        t3 = self._sync()
 
         defines = {
             "N_LIGHTS": len(slot_lights),
+            "N_LIVE": len(live),
             "N_MAT": len(self.scene.materials),
             "N_CG": len(self.scene.cg_objects),
             "N_BAKED": len(self.gpu.baked_ids),
@@ -353,14 +398,14 @@ class GlEngine:
         ctx.disable(ctx.DEPTH_TEST)
         vao.render(vertices=3)
         del units
-        t4 = time.perf_counter()
+        t4 = self._sync()
 
         if glare:
             sx, sy = sigma_pixels(state.glare.sigma, views[0].intrinsics)
             self.glare.run(
                 t["relit"], t["layer"], w, (sx, sy), state.glare.strength, t["final_fbo"]
             )
-        t5 = time.perf_counter()
+        t5 = self._sync()
         raw = t["final_fbo"].read(components=3, dtype="f1")
         image = np.frombuffer(raw, dtype=np.uint8).reshape(h, n * w, 3)
         out = [np.ascontiguousarray(image[:, i * w : (i + 1) * w]) for i in range(n)]
@@ -459,6 +504,7 @@ class GlEngine:
         prog["u_response"].write(self.gpu.response_uniform.tobytes())
         if self.gpu.lut is not None:
             bind("u_lut", self.gpu.lut)
+            bind("u_inverse", self.gpu.inverse)
         prog["u_tone"].value = tuple(float(x) for x in state.tone)
         if "u_default_material" in prog:
             prog["u_default_material"].value = self.scene.material_index(
@@ -532,10 +578,11 @@ class GlEngine:
             for g in tgt["g"]:
                 g.release()
         self._targets.clear()
-        for prog, vao in self._relight.values():
+        for prog, vao in [*self._relight.values(), *self._relight_named.values()]:
             vao.release()
             prog.release()
         self._relight.clear()
+        self._relight_named.clear()
         self._shell_vao.release()
         self._shell_prog.release()
         self._gbuffer_vao.release()

@@ -36,7 +36,8 @@ class GpuSettings:
     cull: bool = True
     paraboloid_edge: float = 0.15  # m, tessellation of the geometry for paraboloid maps
     illum_map: bool = True  # serve still lights from the illuminance map (illum_map.py)
-    illum_map_resolution: int = 512
+    illum_map_resolution: int = 1024
+    profile: bool = False  # wait for the GPU after each stage, so stage times are true
 
 
 def _unindexed(geom: Geometry, layer: float, anchor: NDArray[np.float64]) -> NDArray[np.float32]:
@@ -103,13 +104,24 @@ class SceneGpu:
         self._paraboloid_vbo: Any = None
         self.materials = [m.response for m in scene.materials]
         self.response_uniform, lut_rows = self._responses()
-        self.lut = None
+        self.lut: Any = None
+        self.inverse: Any = None
         if lut_rows:
             table = np.stack(lut_rows).astype(np.float32)
             self.lut = self._keep(
                 ctx.texture((table.shape[1], table.shape[0]), 1, table.tobytes(), dtype="f4")
             )
-            self.lut.filter = (ctx.NEAREST, ctx.NEAREST)
+            self.lut.filter = (ctx.LINEAR, ctx.LINEAR)
+            self.lut.repeat_x = self.lut.repeat_y = False
+            # f⁻¹ at the 256 integer codes a captured pixel can hold: exact, no interpolation
+            codes = np.arange(256, dtype=np.float64)
+            inverse = np.stack(
+                [ch.inverse(codes) for r in self.materials for ch in (r.r, r.g, r.b)]
+            ).astype(np.float32)
+            self.inverse = self._keep(
+                ctx.texture((256, inverse.shape[0]), 1, inverse.tobytes(), dtype="f4")
+            )
+            self.inverse.filter = (ctx.NEAREST, ctx.NEAREST)
         self.cube = self._keep(ctx.buffer(_CUBE.tobytes()))
         self.baked_ids = [b.id for b in scene.baked_lights]
         self.baked = None
@@ -133,23 +145,25 @@ class SceneGpu:
         return obj
 
     def _responses(self) -> tuple[NDArray[np.float32], list[NDArray[np.float32]]]:
+        """The uniform rows of every material channel (response.glsl) and, when any model
+        is a table, the forward tables of every channel (all channels then use tables)."""
         out = np.zeros((len(self.materials) * 6, 4), dtype=np.float32)
+        channels = [ch for resp in self.materials for ch in (resp.r, resp.g, resp.b)]
+        tables = any(isinstance(ch, TableResponse) for ch in channels)
         rows: list[NDArray[np.float32]] = []
-        for m, resp in enumerate(self.materials):
-            for k, ch in enumerate((resp.r, resp.g, resp.b)):
-                i = (m * 3 + k) * 2
-                if isinstance(ch, LinearResponse):
-                    out[i] = (0.0, ch.gain, ch.offset, 1.0)
-                    out[i + 1] = (ch.saturation_lux, ch.black_level, ch.max_code, -1.0)
-                elif isinstance(ch, PowerResponse):
-                    out[i] = (1.0, ch.scale, ch.offset, ch.exponent)
-                    out[i + 1] = (ch.saturation_lux, ch.black_level, ch.max_code, -1.0)
-                else:
-                    assert isinstance(ch, TableResponse)
-                    lut = ch.to_lut(self.settings.lut_size)
-                    out[i] = (2.0, 0.0, 0.0, lut.warp)
-                    out[i + 1] = (lut.e_max, lut.black_level, lut.max_code, float(len(rows)))
-                    rows += [lut.forward, lut.inverse]
+        for i, ch in enumerate(channels):
+            if tables:
+                lut = ch.to_lut(self.settings.lut_size)
+                out[2 * i] = (2.0, 0.0, 0.0, lut.warp)
+                out[2 * i + 1] = (lut.e_max, lut.black_level, lut.max_code, float(i))
+                rows.append(lut.forward)
+            elif isinstance(ch, LinearResponse):
+                out[2 * i] = (0.0, ch.gain, ch.offset, 1.0)
+                out[2 * i + 1] = (ch.saturation_lux, ch.black_level, ch.max_code, -1.0)
+            else:
+                assert isinstance(ch, PowerResponse)
+                out[2 * i] = (1.0, ch.scale, ch.offset, ch.exponent)
+                out[2 * i + 1] = (ch.saturation_lux, ch.black_level, ch.max_code, -1.0)
         return out, rows
 
     @property

@@ -102,11 +102,11 @@ float light_intensity(int i, vec3 dir) {
 
 // Σ over lights at p (relative to the frame origin) with unit normal n; `own` is the light
 // slot whose shell this pixel is (-1 otherwise): lit from inside, unshadowed, full I.
-// `skip_cached` leaves out the lights the illuminance map already holds.
-vec3 lights_illuminance(vec3 p, vec3 n, int own, bool skip_cached) {
+// `count` lights are evaluated: all of them, or (real surfaces) only the first N_LIVE, those
+// the illuminance map does not hold — slots are ordered so.
+vec3 lights_illuminance(vec3 p, vec3 n, int own, int count) {
     vec3 sum = vec3(0.0);
-    for (int i = 0; i < N_LIGHTS; ++i) {
-        if (skip_cached && u_lights[i * 7 + 6].z > 0.5) continue;
+    for (int i = 0; i < count; ++i) {
         vec4 pr = u_lights[i * 7];
         vec3 v = pr.xyz - p;
         float d2 = dot(v, v);

@@ -62,7 +62,8 @@ void main() {
         }
         vec3 delta = vec3(0.0);
 #if N_LIGHTS > 0
-        delta += lights_illuminance(g0.xyz, g1.xyz, layer == 3 ? obj : -1, layer == 1);
+        delta += lights_illuminance(g0.xyz, g1.xyz, layer == 3 ? obj : -1,
+                                    layer == 1 ? N_LIVE : N_LIGHTS);
 #endif
         if (layer == 1) {
 #if N_BAKED > 0

@@ -1,43 +1,44 @@
-// Illuminance–RGB models per material and channel (andon/engine/response.py):
-// linear and power curves analytically (exact), tables through their float32 lookup tables
-// with exact linear interpolation between two fetched texels.
+// Illuminance–RGB models per material and channel (andon/engine/response.py).
 //
-// u_response[(m*3 + k)*2 + 0] = (kind, gain|scale, offset, exponent|warp)
-// u_response[(m*3 + k)*2 + 1] = (saturation lux, black level, max code, first LUT row)
-// kind: 0 linear, 1 power (analytic), 2 table (LUT rows: forward, inverse)
+// Without table models (no HAS_TABLE) linear and power curves are evaluated analytically:
+//   u_response[(m*3 + k)*2 + 0] = (kind, gain|scale, offset, exponent)
+//   u_response[(m*3 + k)*2 + 1] = (saturation lux, black level, max code, -)
+// With any table model every channel goes through lookup tables instead, with no branch
+// per kind (on a software rasteriser divergent branches cost both sides):
+//   forward: row m*3+k of u_lut, sampled with linear filtering at u = (E / e_max)^warp
+//            (exact for linear and power curves, whose tables are linear in u);
+//   inverse: row m*3+k of u_inverse holds f⁻¹ at the 256 integer codes — exact, since a
+//            captured pixel is an integer code.
+//   u_response[(m*3 + k)*2 + 0] = (-, -, -, warp);  [.. + 1] = (e_max, -, -, -)
 
 uniform vec4 u_response[N_MAT * 6];
 #if defined HAS_TABLE
-uniform sampler2D u_lut;
-const int LUT_LAST = LUT_SIZE - 1;
-
-float lut_lookup(int row, float u) {
-    float x = clamp(u, 0.0, 1.0) * float(LUT_LAST);
-    int i = min(int(x), LUT_LAST - 1);
-    float f = x - float(i);
-    float a = texelFetch(u_lut, ivec2(i, row), 0).r;
-    float b = texelFetch(u_lut, ivec2(i + 1, row), 0).r;
-    return mix(a, b, f);
-}
+uniform sampler2D u_lut;       // (LUT_SIZE, 3·N_MAT) forward tables, codes
+uniform sampler2D u_inverse;   // (256, 3·N_MAT) f⁻¹ at integer codes, lux
 #endif
 
 float response_forward(int m, int k, float e) {
     vec4 a = u_response[(m * 3 + k) * 2];
     vec4 b = u_response[(m * 3 + k) * 2 + 1];
-    if (e >= b.x) return b.z;
 #if defined HAS_TABLE
-    if (a.x > 1.5) return lut_lookup(int(b.w), pow(clamp(e / b.x, 0.0, 1.0), a.w));
-#endif
+    float u = pow(clamp(e / b.x, 0.0, 1.0), a.w);
+    float x = (u * float(LUT_SIZE - 1) + 0.5) / float(LUT_SIZE);
+    float y = (float(m * 3 + k) + 0.5) / float(N_MAT * 3);
+    return texture(u_lut, vec2(x, y)).r;
+#else
+    if (e >= b.x) return b.z;
     return clamp(a.z + a.y * pow(max(e, 0.0), a.w), b.y, b.z);
+#endif
 }
 
 float response_inverse(int m, int k, float c) {
+#if defined HAS_TABLE
+    return texelFetch(u_inverse, ivec2(int(clamp(c, 0.0, 255.0) + 0.5), m * 3 + k), 0).r;
+#else
     vec4 a = u_response[(m * 3 + k) * 2];
     vec4 b = u_response[(m * 3 + k) * 2 + 1];
-#if defined HAS_TABLE
-    if (a.x > 1.5) return lut_lookup(int(b.w) + 1, c / 255.0);
-#endif
     return clamp(pow(max(c - a.z, 0.0) / a.y, 1.0 / a.w), 0.0, b.x);
+#endif
 }
 
 vec3 forward3(int m, vec3 e) {

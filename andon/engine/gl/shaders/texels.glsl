@@ -28,6 +28,6 @@ out vec4 o_delta;
 
 void main() {
     if (v_layer > 1.5) discard;  // CG objects have no lightmap
-    o_delta = vec4(lights_illuminance(v_position, v_normal, -1, false), 1.0);
+    o_delta = vec4(lights_illuminance(v_position, v_normal, -1, N_LIGHTS), 1.0);
 }
 #endif

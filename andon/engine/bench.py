@@ -1,0 +1,382 @@
+"""`andon bench`: speed against error for every knob of the GL engine (DESIGN.md §5).
+
+On the demo scene (two shadowed lights, an emitter with glare, one baked light), for each
+setting: milliseconds per stereo frame (median and p95 over many frames after warm-up, with
+lights still or every light moving every frame) beside the error of its output against the
+float64 reference (PSNR, share of pixels within one code value), and per-stage times from
+a profiled run. Baselines measured in the same run: the null pipeline (upload, one trivial
+pass, read-back) and a vectorised float32 NumPy/OpenCV relighter on the same G-buffer.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import platform
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from andon.engine.agreement import psnr
+from andon.engine.bundle import SceneBundle, load_bundle
+from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+from andon.engine.geometry import Intrinsics
+from andon.engine.lighting import LightingState
+from andon.engine.reference import ReferenceRelighter, View
+
+BENCH_TIME = 1.0  # seconds along the demo's camera path
+
+
+@dataclass(frozen=True)
+class Row:
+    """One setting: a name, GpuSettings overrides, whether lights move every frame."""
+
+    config: str
+    overrides: dict[str, Any]
+    moving: bool = False
+
+
+FULL_ROWS = (
+    Row("default (lights still)", {}),
+    Row("default, every light moving", {}, moving=True),
+    Row("ΔE per pixel (no illuminance map), still", {"illum_map": False}),
+    Row("illuminance map 512", {"illum_map_resolution": 512}),
+    Row("illuminance map 2048", {"illum_map_resolution": 2048}),
+    Row("shadows 512, moving", {"shadow_resolution": 512}, moving=True),
+    Row("shadows 2048, moving", {"shadow_resolution": 2048}, moving=True),
+    Row("shadows dual-paraboloid, moving", {"shadow_kind": "paraboloid"}, moving=True),
+    Row("LUT 256", {"lut_size": 256}),
+    Row("LUT 4096", {"lut_size": 4096}),
+    Row("glare exact (full resolution)", {"glare_max_sigma": 1e9}),
+    Row("glare pyramid, σ ≤ 1.5 px per level", {"glare_max_sigma": 1.5}),
+    Row("half-float buffers", {"half_float": True}),
+    Row("no light culling, moving", {"cull": False}, moving=True),
+)
+LARGE_ROWS = (FULL_ROWS[0], FULL_ROWS[1], FULL_ROWS[2])
+QUICK_ROWS = (FULL_ROWS[0], FULL_ROWS[1], FULL_ROWS[2], FULL_ROWS[10])
+
+
+def moving_state(base: LightingState, k: int) -> LightingState:
+    """`base` with every light moved a little along a circle (frame k): a new state each
+    frame, so shadow maps and the illuminance map must follow."""
+    lights = []
+    for i, light in enumerate(base.lights):
+        a = 0.2 * k + i
+        offset = np.array([0.03 * math.cos(a), 0.03 * math.sin(a), 0.0])
+        lights.append(light.model_copy(update={"position": tuple(np.add(light.position, offset))}))
+    return base.model_copy(update={"lights": tuple(lights), "version": base.version + k})
+
+
+def machine() -> dict[str, Any]:
+    """CPU, cores and the GL renderer of this machine."""
+    from andon.engine.gl.context import GlContext
+
+    cpu = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            for line in fh:
+                if line.startswith("model name"):
+                    cpu = line.split(":", 1)[1].strip()
+                    break
+    except OSError:
+        pass
+    with GlContext() as gl:
+        info = gl.info
+    return {
+        "cpu": cpu,
+        "cores": os.cpu_count(),
+        "renderer": info.renderer,
+        "gl_version": info.version,
+        "gpu": None if info.software else info.renderer,
+    }
+
+
+def _percentile(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.asarray(xs), q))
+
+
+class Bench:
+    """Runs the rows at the given resolutions; `progress(fraction)` is called as it goes."""
+
+    def __init__(
+        self,
+        folder: Path,
+        resolutions: list[tuple[int, int]],
+        rows: tuple[Row, ...],
+        frames: int,
+        warmup: int,
+        large_rows: tuple[Row, ...] = LARGE_ROWS,
+        progress: Callable[[float], None] | None = None,
+    ) -> None:
+        self.folder = folder
+        self.resolutions = resolutions
+        self.rows = rows
+        self.large_rows = large_rows
+        self.frames = frames
+        self.warmup = warmup
+        self.progress = progress or (lambda _f: None)
+
+    def _views(
+        self, bundle: SceneBundle, ref: ReferenceRelighter, size: tuple[int, int]
+    ) -> list[View]:
+        rig = bundle.scene.rig("hmd")
+        poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], BENCH_TIME))
+        base = rig.views[0].intrinsics.to_intrinsics()
+        w, h = size
+        # the demo's lens, scaled to the width; the height crops or extends the field
+        s = w / base.width
+        intr = Intrinsics(base.fx * s, base.fy * s, (w - 1) / 2, (h - 1) / 2, w, h)
+        cache = self.folder / f"capture_{w}x{h}.npz"
+        if cache.is_file():
+            data = np.load(cache)
+            images = [data[f"v{i}"] for i in range(len(poses))]
+        else:
+            images = [ref.capture(intr, p) for p in poses]
+            np.savez_compressed(cache, **{f"v{i}": im for i, im in enumerate(images)})
+        return [View(im, intr, p) for im, p in zip(images, poses, strict=True)]
+
+    def run(self) -> dict[str, Any]:
+        from andon.engine.gl import GlContext, GlEngine, GpuSettings
+
+        scene_path = self.folder / "scene" / "scene.json"
+        if not scene_path.is_file():
+            build_demo(self.folder / "scene")
+        bundle = load_bundle(scene_path)
+        ref = ReferenceRelighter(bundle)
+        state = demo_state(BENCH_TIME)
+        out: dict[str, Any] = {"machine": machine(), "rows": [], "baselines": []}
+        plan = [
+            (size, self.rows if i == 0 else self.large_rows)
+            for i, size in enumerate(self.resolutions)
+        ]
+        total = sum(len(r) + 2 for _, r in plan)
+        done = 0
+        with GlContext() as gl:
+            for size, rows in plan:
+                views = self._views(bundle, ref, size)
+                reference = [r.image for r in ref.relight(views, state)]
+                for row in rows:
+                    settings = replace(GpuSettings(), **row.overrides)
+                    with GlEngine(bundle, settings, context=gl) as engine:
+                        out["rows"].append(self._row(engine, row, views, state, reference, size))
+                    done += 1
+                    self.progress(done / total)
+                out["baselines"].append(self._baselines(gl, bundle, views, state, reference, size))
+                done += 2
+                self.progress(done / total)
+        for row in out["rows"]:
+            base = next(b for b in out["baselines"] if b["resolution"] == row["resolution"])
+            row["relight_over_null"] = row["ms_median"] / max(base["null_ms_median"], 1e-9)
+        return out
+
+    def _baselines(
+        self,
+        gl: Any,
+        bundle: SceneBundle,
+        views: list[View],
+        state: LightingState,
+        reference: list[NDArray[np.uint8]],
+        size: tuple[int, int],
+    ) -> dict[str, Any]:
+        """The null pipeline and the NumPy relighter on the engine's G-buffer."""
+        from andon.engine.gl import GlEngine
+        from andon.engine.numpy_relight import NumpyRelighter
+
+        with GlEngine(bundle, context=gl) as engine:
+            null = self._time(lambda _k: engine.null_frame(views))
+            engine.relight(views, state)
+            gbuffer = engine.gbuffer()
+        numpy = NumpyRelighter(bundle)
+        captured = np.concatenate([v.image for v in views], axis=1)
+        origin = np.asarray(views[0].pose.position)
+
+        def numpy_frame(_k: int) -> NDArray[np.uint8]:
+            return numpy.relight(gbuffer, captured, state, views[0].intrinsics, size[0], origin)
+
+        numpy_times = self._time(numpy_frame, frames=max(3, self.frames // 5), warmup=1)
+        approx = numpy_frame(0)
+        w = size[0]
+        eyes = [approx[:, i * w : (i + 1) * w] for i in range(len(views))]
+        within = [
+            float((np.abs(a.astype(int) - b.astype(int)).max(-1) <= 1).mean())
+            for a, b in zip(eyes, reference, strict=True)
+        ]
+        return {
+            "resolution": list(size),
+            "null_ms_median": float(np.median(null)),
+            "null_ms_p95": _percentile(null, 95),
+            "numpy_ms_median": float(np.median(numpy_times)),
+            "numpy_psnr_db": float(min(psnr(a, b) for a, b in zip(eyes, reference, strict=True))),
+            "numpy_within_1": float(min(within)),
+            "numpy_note": "float32 NumPy/OpenCV on the engine's G-buffer, no shadows",
+        }
+
+    def _time(
+        self, frame: Callable[[int], object], frames: int | None = None, warmup: int | None = None
+    ) -> list[float]:
+        for k in range(self.warmup if warmup is None else warmup):
+            frame(k)
+        times = []
+        for k in range(self.frames if frames is None else frames):
+            t0 = time.perf_counter()
+            frame(k)
+            times.append((time.perf_counter() - t0) * 1e3)
+        return times
+
+    def _row(
+        self,
+        engine: Any,
+        row: Row,
+        views: list[View],
+        state: LightingState,
+        reference: list[NDArray[np.uint8]],
+        size: tuple[int, int],
+    ) -> dict[str, Any]:
+        def frame(k: int) -> list[NDArray[np.uint8]]:
+            s = (
+                moving_state(state, k + 1)
+                if row.moving
+                else state.model_copy(update={"version": k})
+            )
+            return list(engine.relight(views, s))
+
+        times = self._time(frame)
+        # the error of what this setting shows for the reference state: after warm-up for
+        # still rows (the illuminance map is in use), the first frame of a move otherwise
+        images = engine.relight(views, state.model_copy(update={"version": 10_000}))
+        if not row.moving:
+            images = engine.relight(views, state.model_copy(update={"version": 10_001}))
+        err = [psnr(a, b) for a, b in zip(images, reference, strict=True)]
+        within = [
+            float((np.abs(a.astype(int) - b.astype(int)).max(-1) <= 1).mean())
+            for a, b in zip(images, reference, strict=True)
+        ]
+        engine.settings = replace(engine.settings, profile=True)
+        stages: dict[str, list[float]] = {}
+        for k in range(max(3, self.frames // 4)):
+            frame(self.frames + k)
+            st = engine.stats
+            for name in ("upload", "shadows", "gbuffer", "lighting", "glare", "readback"):
+                stages.setdefault(name, []).append(getattr(st, f"{name}_ms"))
+        engine.settings = replace(engine.settings, profile=False)
+        return {
+            "config": row.config,
+            "resolution": list(size),
+            "lights_moving": row.moving,
+            "ms_median": float(np.median(times)),
+            "ms_p95": _percentile(times, 95),
+            "fps_median": 1e3 / float(np.median(times)),
+            "psnr_db": float(min(err)),
+            "within_1": float(min(within)),
+            "stages_ms": {k: float(np.median(v)) for k, v in stages.items()},
+        }
+
+
+def table(result: dict[str, Any]) -> str:
+    """The result as a Markdown table."""
+    lines = [
+        "| setting | resolution | ms median | ms p95 | stereo fps | × null | PSNR dB | within 1 |",
+        "|---|---|---:|---:|---:|---:|---:|---:|",
+    ]
+    for r in result["rows"]:
+        w, h = r["resolution"]
+        lines.append(
+            f"| {r['config']} | {w}×{h} | {r['ms_median']:.1f} | {r['ms_p95']:.1f} | "
+            f"{r['fps_median']:.1f} | {r['relight_over_null']:.1f} | {r['psnr_db']:.1f} | "
+            f"{100 * r['within_1']:.2f} % |"
+        )
+    lines += [
+        "",
+        "| baseline | resolution | ms median | PSNR dB | within 1 |",
+        "|---|---|---:|---:|---:|",
+    ]
+    for b in result["baselines"]:
+        w, h = b["resolution"]
+        lines.append(
+            f"| null pipeline (upload, one pass, read-back) | {w}×{h} | "
+            f"{b['null_ms_median']:.1f} | – | – |"
+        )
+        lines.append(
+            f"| NumPy/OpenCV float32, no shadows | {w}×{h} | {b['numpy_ms_median']:.1f} | "
+            f"{b['numpy_psnr_db']:.1f} | {100 * b['numpy_within_1']:.2f} % |"
+        )
+    stage_names = ("upload", "shadows", "gbuffer", "lighting", "glare", "readback")
+    lines += [
+        "",
+        "Stages (ms, profiled run: the GPU is waited for after each stage)",
+        "",
+        "| setting | resolution | " + " | ".join(stage_names) + " |",
+        "|---|---|" + "---:|" * len(stage_names),
+    ]
+    for r in result["rows"]:
+        w, h = r["resolution"]
+        cells = " | ".join(f"{r['stages_ms'][s]:.1f}" for s in stage_names)
+        lines.append(f"| {r['config']} | {w}×{h} | {cells} |")
+    return "\n".join(lines)
+
+
+def plot(result: dict[str, Any], path: Path) -> None:
+    """A PNG scatter of milliseconds per stereo frame against PSNR, one point per row."""
+    import cv2
+
+    w, h, m = 1000, 640, 80
+    img = np.full((h, w, 3), 255, np.uint8)
+    rows = result["rows"]
+    xs = [r["ms_median"] for r in rows] + [b["numpy_ms_median"] for b in result["baselines"]]
+    ys = [min(r["psnr_db"], 80.0) for r in rows] + [b["numpy_psnr_db"] for b in result["baselines"]]
+    x0, x1 = 0.0, max(xs) * 1.1
+    y0, y1 = min(ys) - 2, max(ys) + 2
+
+    def px(x: float, y: float) -> tuple[int, int]:
+        return (
+            int(m + (x - x0) / (x1 - x0) * (w - 2 * m)),
+            int(h - m - (y - y0) / (y1 - y0) * (h - 2 * m)),
+        )
+
+    cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
+    font = cv2.FONT_HERSHEY_SIMPLEX
+    cv2.putText(
+        img, "ms per stereo frame (median)", (w // 2 - 150, h - 25), font, 0.6, (0, 0, 0), 1
+    )
+    cv2.putText(img, "PSNR vs float64 reference (dB)", (10, 40), font, 0.6, (0, 0, 0), 1)
+    for k in range(5):
+        xv = x0 + (x1 - x0) * k / 4
+        yv = y0 + (y1 - y0) * k / 4
+        cv2.putText(img, f"{xv:.0f}", (px(xv, y0)[0] - 10, h - m + 20), font, 0.45, (0, 0, 0), 1)
+        cv2.putText(img, f"{yv:.1f}", (10, px(x0, yv)[1] + 5), font, 0.45, (0, 0, 0), 1)
+    for r in rows:
+        colour = (200, 60, 40) if r["resolution"][0] <= 640 else (40, 120, 200)
+        p = px(r["ms_median"], min(r["psnr_db"], 80.0))
+        cv2.circle(img, p, 5, colour, -1)
+        cv2.putText(
+            img,
+            r["config"][:34].encode("ascii", "replace").decode(),
+            (p[0] + 7, p[1] - 4),
+            font,
+            0.38,
+            colour,
+            1,
+        )
+    for b in result["baselines"]:
+        p = px(b["numpy_ms_median"], b["numpy_psnr_db"])
+        cv2.drawMarker(img, p, (0, 140, 0), cv2.MARKER_SQUARE, 10, 2)
+        cv2.putText(
+            img,
+            f"NumPy {b['resolution'][0]}x{b['resolution'][1]}",
+            (p[0] + 7, p[1] - 4),
+            font,
+            0.4,
+            (0, 140, 0),
+            1,
+        )
+        n = px(b["null_ms_median"], y0 + 0.5)
+        cv2.drawMarker(img, n, (0, 0, 0), cv2.MARKER_TRIANGLE_UP, 10, 2)
+        cv2.putText(
+            img, f"null {b['resolution'][0]}", (n[0] + 7, n[1] - 4), font, 0.4, (0, 0, 0), 1
+        )
+    cv2.imwrite(str(path), img)
