@@ -500,3 +500,15 @@ def test_illuminance_map_of_a_smooth_light_matches_per_pixel(
         assert engine.stats.lights_cached == 1
     d = np.abs(first.astype(int) - second.astype(int))
     assert (d.max(-1) <= 1).mean() >= 0.999 and d.max() <= 2
+
+
+def test_dual_paraboloid_seam_through_an_occluder(gl: GlContext, make_bundle: BundleMaker) -> None:
+    # the light's axis lies along +X, so the seam between its two paraboloids is the plane
+    # x = 0, which cuts through the block and its shadow on the floor
+    scene = make_bundle(
+        {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}
+    )
+    light = PointLight(id="p", position=(0.0, 0.0, 1.5), direction=(1, 0, 0), intensity=80.0)
+    settings = GpuSettings(shadow_kind="paraboloid")
+    results = run_both(gl, scene, LightingState(lights=(light,)), settings=settings)
+    assert_agrees(results, 0.99)

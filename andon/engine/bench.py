@@ -44,7 +44,7 @@ class Row:
 FULL_ROWS = (
     Row("default (lights still)", {}),
     Row("default, every light moving", {}, moving=True),
-    Row("ΔE per pixel (no illuminance map), still", {"illum_map": False}),
+    Row("dE per pixel (no illuminance map), still", {"illum_map": False}),
     Row("illuminance map 512", {"illum_map_resolution": 512}),
     Row("illuminance map 2048", {"illum_map_resolution": 2048}),
     Row("shadows 512, moving", {"shadow_resolution": 512}, moving=True),
@@ -53,7 +53,7 @@ FULL_ROWS = (
     Row("LUT 256", {"lut_size": 256}),
     Row("LUT 4096", {"lut_size": 4096}),
     Row("glare exact (full resolution)", {"glare_max_sigma": 1e9}),
-    Row("glare pyramid, σ ≤ 1.5 px per level", {"glare_max_sigma": 1.5}),
+    Row("glare pyramid, sigma <= 1.5 px per level", {"glare_max_sigma": 1.5}),
     Row("half-float buffers", {"half_float": True}),
     Row("no light culling, moving", {"cull": False}, moving=True),
 )
