@@ -25,6 +25,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "calibrate": ("calibrate", "calibrate a mono or stereo camera from chessboard images"),
     "tracker": ("tracker", "read a Polhemus Fastrak and print its records"),
     "serve": ("serve", "run the relighting service"),
+    "client": ("client", "stream stereo frames and poses to the service, show the relit frames"),
     "gl-info": ("gl_info", "report the OpenGL context the engine gets (renderer, limits)"),
     "bench": ("bench", "speed against error of the engine's settings, with baselines"),
 }
