@@ -1,12 +1,18 @@
 #!/usr/bin/env bash
 # Prepare this machine for andon: Mesa's EGL for headless OpenGL when it is missing
 # (Debian packages, needs root), then a virtual environment in .venv holding andon and its
-# test tools. Safe to run again: it only does what is missing.
+# test tools. `--test` also installs what the tests drive for real: Chromium for the
+# operator-page tests and redis-server for the shared-store tests.
+# Safe to run again: it only does what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+debian=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)
+if [ "${1:-}" = "--test" ]; then
+    debian+=(chromium redis-server)
+fi
 apt_missing=()
-for pkg in libegl1 libegl-mesa0 libgl1-mesa-dri libgles2; do
+for pkg in "${debian[@]}"; do
     dpkg-query -W -f='${Status}' "$pkg" 2>/dev/null | grep -q "install ok installed" || apt_missing+=("$pkg")
 done
 python=${PYTHON:-python3}

@@ -3,5 +3,5 @@
 # every test, against the shared reference data in ../shared/data.
 set -euo pipefail
 cd "$(dirname "$0")/.."
-bash scripts/setup.sh
+bash scripts/setup.sh --test
 exec .venv/bin/python -m pytest "$@"

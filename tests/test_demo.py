@@ -95,6 +95,7 @@ def test_andon_demo_command_writes_frames_and_reports_json(tmp_path: Path) -> No
             "-m",
             "andon",
             "demo",
+            "--offline",
             "--out",
             str(tmp_path / "out"),
             "--scale",
@@ -121,7 +122,17 @@ def test_andon_demo_command_writes_frames_and_reports_json(tmp_path: Path) -> No
 def test_andon_demo_rejects_bad_arguments(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[1]
     result = subprocess.run(
-        [sys.executable, "-m", "andon", "demo", "--out", str(tmp_path), "--scale", "3"],
+        [
+            sys.executable,
+            "-m",
+            "andon",
+            "demo",
+            "--offline",
+            "--out",
+            str(tmp_path),
+            "--scale",
+            "3",
+        ],
         cwd=root,
         capture_output=True,
         text=True,
@@ -129,3 +140,38 @@ def test_andon_demo_rejects_bad_arguments(tmp_path: Path) -> None:
     )
     assert result.returncode == 2
     assert "--scale must lie in [0.05, 1], got 3.0" in result.stderr
+
+
+def test_live_demo_serves_and_streams_the_simulated_hmd(tmp_path: Path) -> None:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    root = Path(__file__).resolve().parents[1]
+    result = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "andon",
+            "demo",
+            "--out",
+            str(tmp_path / "live"),
+            "--scale",
+            "0.15",
+            "--frames",
+            "4",
+            "--port",
+            str(port),
+            "--json",
+        ],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    summary = json.loads(result.stdout)
+    assert summary["mode"] == "live" and summary["relit"] >= 4 and summary["errors"] == 0
+    assert summary["operator_page"] == f"http://127.0.0.1:{port}/"
+    assert (tmp_path / "live" / "relit.avi").stat().st_size > 0
