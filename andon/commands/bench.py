@@ -27,6 +27,12 @@ def configure(parser: argparse.ArgumentParser) -> None:
         help="per-eye sizes, e.g. 640x480,1280x1024",
     )
     parser.add_argument("--frames", type=int, help="timed frames per setting")
+    parser.add_argument(
+        "--e2e",
+        action="store_true",
+        help="also run the end-to-end loopback benchmark (client + service); on by default "
+        "without --quick",
+    )
 
 
 def run(args: argparse.Namespace) -> int:
@@ -46,14 +52,42 @@ def run(args: argparse.Namespace) -> int:
     with Progress("bench") as bar:
         bench.progress = bar.update
         result = bench.run()
+    if args.e2e or not args.quick:
+        from andon.client.loopback_bench import run_loopback
+
+        frames = 30 if args.quick else 150
+        result["end_to_end"] = run_loopback(out / "scene" / "scene.json", frames=frames)
     (out / "bench.json").write_text(json.dumps(result, indent=2) + "\n")
-    (out / "bench.md").write_text(table(result) + "\n")
+    text = table(result)
+    if "end_to_end" in result:
+        text += "\n\n" + e2e_table(result["end_to_end"])
+    (out / "bench.md").write_text(text + "\n")
     plot(result, out / "bench.png")
     if args.json:
         print(json.dumps(result, indent=2))
     else:
         m = result["machine"]
         print(f"{m['renderer']} on {m['cpu']} ({m['cores']} cores)\n")
-        print(table(result))
+        print(text)
         print(f"\nwritten: {out / 'bench.json'}, {out / 'bench.md'}, {out / 'bench.png'}")
     return 0
+
+
+def e2e_table(e2e: dict[str, object]) -> str:
+    """The end-to-end rows as a Markdown table."""
+    lines = [
+        "End to end on loopback (HMD client → service → client, stereo, JPEG both ways)",
+        "",
+        "| renderer | resolution | stereo fps | RTT p50 ms | p95 | p99 | server render ms |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    rows = e2e["rows"]
+    assert isinstance(rows, list)
+    for r in rows:
+        w, h = r["resolution"]
+        name = "GL engine" if r["renderer"] == "gl" else "null (codec-only floor)"
+        lines.append(
+            f"| {name} | {w}×{h} | {r['fps']:.1f} | {r['rtt_ms_p50']:.1f} | "
+            f"{r['rtt_ms_p95']:.1f} | {r['rtt_ms_p99']:.1f} | {r['server_render_ms_median']:.1f} |"
+        )
+    return "\n".join(lines)

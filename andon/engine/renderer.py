@@ -19,7 +19,7 @@ from andon.engine.errors import InputError
 from andon.engine.lighting import LightingState
 from andon.engine.reference import ReferenceRelighter, View
 
-RendererKind = Literal["auto", "gl", "reference"]
+RendererKind = Literal["auto", "gl", "reference", "null"]
 
 
 class Renderer(Protocol):
@@ -60,11 +60,30 @@ class ReferenceRenderer:
         self.close()
 
 
+class NullRenderer:
+    """Returns every view's captured image unchanged: the codec-only floor that `andon
+    bench` measures the service's round trip against (decode, queue, encode, no relight)."""
+
+    name = "null"
+
+    def __init__(self, bundle: SceneBundle) -> None:
+        self.bundle = bundle
+
+    def relight(self, views: Sequence[View], state: LightingState) -> list[NDArray[np.uint8]]:
+        return [v.image for v in views]
+
+    def close(self) -> None:
+        pass
+
+
 def open_renderer(bundle: SceneBundle, kind: RendererKind = "reference") -> Renderer:
-    """A renderer for `bundle`: `reference`, `gl` (the moderngl engine), or `auto` (GL when
-    a context can be created, else the reference). Call on the thread that will use it."""
+    """A renderer for `bundle`: `reference`, `gl` (the moderngl engine), `auto` (GL when a
+    context can be created, else the reference), or `null` (no relighting, for benchmarks).
+    Call on the thread that will use it."""
     if kind == "reference":
         return ReferenceRenderer(bundle)
+    if kind == "null":
+        return NullRenderer(bundle)
     if kind in ("gl", "auto"):
         try:
             from andon.engine.gl import GlRenderer
@@ -79,4 +98,4 @@ def open_renderer(bundle: SceneBundle, kind: RendererKind = "reference") -> Rend
                 raise
             return ReferenceRenderer(bundle)
         return renderer
-    raise InputError(f"expected one of auto, gl, reference; got {kind!r}", "renderer")
+    raise InputError(f"expected one of auto, gl, reference, null; got {kind!r}", "renderer")
