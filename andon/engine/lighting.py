@@ -6,21 +6,21 @@ angles in degrees, colours as linear RGB multipliers (1, 1, 1 = white).
 
 from __future__ import annotations
 
-import json
 import math
 from pathlib import Path
 from typing import Annotated, Literal
 
-from pydantic import Field, ValidationError, field_validator, model_validator
+from pydantic import Field, field_validator, model_validator
 
-from andon.engine.errors import InputError
 from andon.engine.models import (
     Identifier,
     NonNegative,
     Rgb,
     StrictModel,
     Vec3,
-    format_validation_error,
+    parse_document,
+    read_document,
+    write_document,
 )
 
 # A light's physical radius keeps 1/d² finite (DESIGN.md §1: max(d², r²)). It must be at
@@ -162,24 +162,14 @@ class LightingState(StrictModel):
 def parse_lighting_state(data: str | bytes | dict[str, object], source: str) -> LightingState:
     """Validate a lighting-state document (JSON text or parsed object); InputError names
     every bad field with its JSON path and value."""
-    try:
-        if isinstance(data, dict):
-            return LightingState.model_validate(data)
-        return LightingState.model_validate_json(data)
-    except ValidationError as exc:
-        raise format_validation_error(exc, source) from None
+    return parse_document(LightingState, data, source)
 
 
 def load_lighting_state(path: str | Path) -> LightingState:
     """Read and validate a lighting-state JSON file."""
-    p = Path(path)
-    try:
-        text = p.read_bytes()
-    except OSError as exc:
-        raise InputError(f"cannot read lighting state: {exc.strerror}", str(p)) from None
-    return parse_lighting_state(text, str(p))
+    return read_document(LightingState, path, "lighting state")
 
 
 def save_lighting_state(state: LightingState, path: str | Path) -> None:
     """Write `state` as indented JSON."""
-    Path(path).write_text(json.dumps(state.model_dump(mode="json"), indent=2) + "\n")
+    write_document(state, path)

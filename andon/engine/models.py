@@ -6,7 +6,9 @@ is reported with its JSON path instead of being carried into the renderer.
 
 from __future__ import annotations
 
-from typing import Annotated
+import json
+from pathlib import Path
+from typing import Annotated, TypeVar
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
@@ -48,3 +50,32 @@ def format_validation_error(exc: ValidationError, source: str) -> InputError:
             shown = shown[:77] + "..."
         lines.append(f"{path or '<root>'}: {err['msg']} (got {shown})")
     return InputError("; ".join(lines), source)
+
+
+M = TypeVar("M", bound=BaseModel)
+
+
+def parse_document(model: type[M], data: str | bytes | dict[str, object], source: str) -> M:
+    """Validate a JSON document (text or parsed object) as `model`; InputError names every
+    bad field with its JSON path and value, prefixed by `source`."""
+    try:
+        if isinstance(data, dict):
+            return model.model_validate(data)
+        return model.model_validate_json(data)
+    except ValidationError as exc:
+        raise format_validation_error(exc, source) from None
+
+
+def read_document(model: type[M], path: str | Path, what: str) -> M:
+    """Read and validate a JSON file as `model` (`what` names it in the error)."""
+    p = Path(path)
+    try:
+        text = p.read_bytes()
+    except OSError as exc:
+        raise InputError(f"cannot read {what}: {exc.strerror}", str(p)) from None
+    return parse_document(model, text, str(p))
+
+
+def write_document(doc: BaseModel, path: str | Path) -> None:
+    """Write a model as indented JSON."""
+    Path(path).write_text(json.dumps(doc.model_dump(mode="json"), indent=2) + "\n")

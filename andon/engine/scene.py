@@ -8,12 +8,11 @@ DESIGN.md §3: metres, world frame right-handed with Z up, lux, candela, degrees
 from __future__ import annotations
 
 import itertools
-import json
 import math
 from pathlib import Path, PurePosixPath
 from typing import Annotated, Literal
 
-from pydantic import AfterValidator, Field, ValidationError, model_validator
+from pydantic import AfterValidator, Field, model_validator
 
 from andon.engine.errors import InputError
 from andon.engine.geometry import Intrinsics
@@ -26,7 +25,9 @@ from andon.engine.models import (
     StrictModel,
     UnitRgb,
     Vec3,
-    format_validation_error,
+    parse_document,
+    read_document,
+    write_document,
 )
 from andon.engine.response import RgbResponse
 
@@ -316,26 +317,17 @@ def _unique(ids: list[str], where: str) -> None:
 
 def parse_scene(data: str | bytes | dict[str, object], source: str) -> Scene:
     """Validate a scene document; InputError names each bad field by JSON path and value."""
-    try:
-        if isinstance(data, dict):
-            return Scene.model_validate(data)
-        return Scene.model_validate_json(data)
-    except ValidationError as exc:
-        raise format_validation_error(exc, source) from None
+    return parse_document(Scene, data, source)
 
 
 def load_scene(path: str | Path) -> Scene:
     """Read and validate `scene.json` (meshes are loaded by `load_bundle`)."""
-    p = Path(path)
-    try:
-        text = p.read_bytes()
-    except OSError as exc:
-        raise InputError(f"cannot read scene: {exc.strerror}", str(p)) from None
-    return parse_scene(text, str(p))
+    return read_document(Scene, path, "scene")
 
 
 def save_scene(scene: Scene, path: str | Path) -> None:
-    Path(path).write_text(json.dumps(scene.model_dump(mode="json"), indent=2) + "\n")
+    """Write `scene` as indented JSON."""
+    write_document(scene, path)
 
 
 def scene_json_schema() -> dict[str, object]:
