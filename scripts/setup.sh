@@ -2,14 +2,17 @@
 # Prepare this machine for andon: Mesa's EGL for headless OpenGL when it is missing
 # (Debian packages, needs root), then a virtual environment in .venv holding andon and its
 # test tools. `--test` also installs what the tests drive for real: Chromium for the
-# operator-page tests and redis-server for the shared-store tests.
+# operator-page tests, redis-server for the shared-store tests, nginx and systemd for the
+# deploy/ checks (none of them is started as a service here; the tests start their own).
 # Safe to run again: it only does what is missing.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-debian=(libegl1 libegl-mesa0 libgl1-mesa-dri libgles2)
+debian=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libgles2)
 if [ "${1:-}" = "--test" ]; then
-    debian+=(chromium redis-server)
+    # what the tests drive for real: a browser for the operator page, Redis for the shared
+    # store, nginx and systemd-analyze to validate deploy/
+    debian+=(chromium redis-server nginx systemd)
 fi
 apt_missing=()
 for pkg in "${debian[@]}"; do

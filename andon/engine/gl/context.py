@@ -59,7 +59,7 @@ class GlContext:
             raise GlError(
                 f"cannot create an OpenGL {REQUIRED_GL // 100}.{REQUIRED_GL % 100 // 10} context "
                 f"through {backend}: {exc} (on Debian: apt-get install libegl1 libegl-mesa0 "
-                f"libgl1-mesa-dri)"
+                f"libgl1 libgl1-mesa-dri)"
             ) from None
         self.ctx.gc_mode = "context_gc"
         # A framebuffer that outlives every engine: bound before an engine releases its own,
