@@ -168,3 +168,61 @@ def test_client_and_service_with_the_simulated_tracker(
             assert frame.images[k].shape == expected.shape
             # GL against the reference plus the reply's own JPEG (quality 90)
             assert diff.mean() < 3.0 and np.percentile(diff, 99) < 25, (diff.mean(), diff.max())
+
+
+def test_client_reconnects_with_back_off_until_the_service_comes_up(
+    demo: Path, tmp_path: Path
+) -> None:
+    from andon.client.tracking import StaticPoseSource
+
+    port = _free_port()
+    img = np.full((24, 32, 3), 80, np.uint8)
+    views = (
+        p.ViewSpec("left", 30, 30, 15.5, 11.5, 32, 24),
+        p.ViewSpec("right", 30, 30, 15.5, 11.5, 32, 24),
+    )
+    pose = view_poses(
+        load_bundle(demo).scene.rig("hmd"), path_pose(load_bundle(demo).scene.camera_paths[0], 1.0)
+    )[0]
+    got: list[RelitFrame] = []
+    source = SyntheticSource(lambda _t: (img, img), fps=20.0)
+    client = StreamClient(
+        f"ws://127.0.0.1:{port}/ws/stream",
+        source,
+        StaticPoseSource(pose),
+        p.Hello(role="hmd", views=views),
+        CallbackSink(got.append),
+        max_frames=3,
+    )
+    proc = None
+    with source, client:
+        deadline = time.monotonic() + 30
+        while client.stats.reconnects < 3:  # 0.2 s, 0.4 s, 0.8 s apart
+            assert time.monotonic() < deadline
+            time.sleep(0.05)
+        assert client.stats.relit == 0 and client.stats.last_error
+        proc = subprocess.Popen(
+            [
+                sys.executable,
+                "-m",
+                "andon",
+                "serve",
+                "--scene",
+                str(demo.parent),
+                "--port",
+                str(port),
+                "--data-dir",
+                str(tmp_path / "data"),
+                "--renderer",
+                "gl",
+            ],
+            cwd=ROOT,
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            assert client.wait(timeout=120), client.stats.last_error
+        finally:
+            proc.terminate()
+            proc.wait(timeout=20)
+    assert len(got) >= 3 and all(f.images[0].shape == (24, 32, 3) for f in got)
