@@ -79,6 +79,7 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
 
     flags = ["HAS_TABLE", "HAS_IES", "HAS_SHADOWS", "GLARE"]
     base = {
+        "N_VIEWS": 2,
         "N_LIGHTS": 2,
         "N_LIVE": 1,
         "N_MAT": 3,
@@ -512,3 +513,28 @@ def test_dual_paraboloid_seam_through_an_occluder(gl: GlContext, make_bundle: Bu
     settings = GpuSettings(shadow_kind="paraboloid")
     results = run_both(gl, scene, LightingState(lights=(light,)), settings=settings)
     assert_agrees(results, 0.99)
+
+
+def test_exposure_scales_the_real_illuminance_only(gl: GlContext, make_bundle: BundleMaker) -> None:
+    scene = make_bundle(
+        {"floor.ply": plane(6.0)},
+        cg={"cube.ply": box((-0.2, -0.2, 0.0), (0.2, 0.2, 0.3))},
+        cg_real_illuminance=(40.0, 40.0, 40.0),
+    )
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    img = np.full((INTR.height, INTR.width, 3), 100, np.uint8)
+    state = LightingState(lights=(PointLight(id="p", position=(0.5, 0, 1), intensity=20.0),))
+    bright = View(img, INTR, DOWN, exposure=2.0)
+    out = ref.relight_view(bright, state)
+    real = out.gbuffer.layer == 1
+    cg = out.gbuffer.layer == 2
+    assert real.any() and cg.any()
+    # linear gain 1: the pixel reads back as 100 / 2 lux; the CG cube keeps its 40 lux
+    np.testing.assert_allclose(out.codes[real][:, 0], 50.0 + out.delta_e[real][:, 0], rtol=1e-9)
+    np.testing.assert_allclose(out.codes[cg][:, 0], np.minimum(40.0 + out.delta_e[cg][:, 0], 255))
+    with GlEngine(bundle, context=gl) as engine:
+        both = engine.relight([View(img, INTR, DOWN, exposure=1.0), bright], state)
+    a = compare(both[1], out, bright, state, ref)
+    assert a.unexplained == 0 and a.interior_max <= 1, a
+    assert np.abs(both[0].astype(int) - both[1].astype(int)).max() > 20  # per-view exposure

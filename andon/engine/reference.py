@@ -28,6 +28,7 @@ world origin loses nothing. Conventions and choices the faster paths must share:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -59,11 +60,16 @@ class View:
 
     image : (h, w, 3) uint8, RGB, the undistorted captured frame (h, w as `intrinsics`).
     pose : camera-to-world.
+    exposure : the camera's exposure relative to the one its materials' illuminance–RGB
+        models were measured at (2.0: twice the light gathered). The real illuminance read
+        back from a pixel is f⁻¹(c) / exposure, and the relit frame is at the calibration
+        exposure, whatever an auto-exposing camera did; CG objects are not affected.
     """
 
     image: NDArray[np.uint8]
     intrinsics: Intrinsics
     pose: Pose
+    exposure: float = 1.0
 
     def __post_init__(self) -> None:
         expected = (self.intrinsics.height, self.intrinsics.width, 3)
@@ -72,6 +78,8 @@ class View:
                 f"expected a {expected} uint8 RGB image, got {self.image.shape} {self.image.dtype}",
                 "view.image",
             )
+        if not (math.isfinite(self.exposure) and self.exposure > 0):
+            raise InputError(f"expected a positive exposure, got {self.exposure}", "view.exposure")
 
 
 @dataclass(frozen=True)
@@ -361,6 +369,7 @@ class ReferenceRelighter:
         delta: NDArray[np.float64],
         tone: NDArray[np.float64],
         real_e: NDArray[np.float64] | None = None,
+        exposure: float = 1.0,
     ) -> NDArray[np.float64]:
         """Codes c' per pixel; `real_e` (h, w, 3) lux, when given, replaces f⁻¹(captured)
         on real surfaces and in the background (the ground truth's exact illuminance)."""
@@ -374,12 +383,12 @@ class ReferenceRelighter:
         none = np.flatnonzero(layer == LAYER_NONE)
         f_def = self._responses[self._default]
         exact = None if real_e is None else real_e.reshape(-1, 3)
-        e_none = f_def.inverse(cap[none]) if exact is None else exact[none]
+        e_none = f_def.inverse(cap[none]) / exposure if exact is None else exact[none]
         out[none] = f_def.forward(tone * e_none)
         for m in np.unique(mat[layer != LAYER_NONE]):
             f = self._responses[int(m)]
             real = np.flatnonzero((mat == m) & (layer == LAYER_SURFACE))
-            e_real = f.inverse(cap[real]) if exact is None else exact[real]
+            e_real = f.inverse(cap[real]) / exposure if exact is None else exact[real]
             out[real] = f.forward(tone * e_real + de[real])
             virt = np.flatnonzero((mat == m) & ((layer == LAYER_CG) | (layer == LAYER_SHELL)))
             if len(virt):
@@ -401,7 +410,9 @@ class ReferenceRelighter:
 
     def relight_view(self, view: View, state: LightingState) -> RelitView:
         """Relight one view under `state` (see the module docstring for every convention)."""
-        return self._render(view.intrinsics, view.pose, state, view.image.astype(np.float64))
+        return self._render(
+            view.intrinsics, view.pose, state, view.image.astype(np.float64), None, view.exposure
+        )
 
     def ground_truth(self, intrinsics: Intrinsics, pose: Pose, state: LightingState) -> RelitView:
         """What the relit view should be: the room's exact real illuminance (from
@@ -417,13 +428,14 @@ class ReferenceRelighter:
         state: LightingState,
         captured: NDArray[np.float64],
         real_e: NDArray[np.float64] | None = None,
+        exposure: float = 1.0,
     ) -> RelitView:
         self.scene.check_state(state)
         origin = np.asarray(pose.position, dtype=np.float64)
         gb, casters = self.gbuffer(intrinsics, pose, state)
         delta = self.delta_e(gb, state, origin, casters)
         tone = np.asarray(state.tone, dtype=np.float64)
-        codes = self._convert(gb, captured, delta, tone, real_e)
+        codes = self._convert(gb, captured, delta, tone, real_e, exposure)
         glare = np.zeros_like(codes)
         shell = gb.layer == LAYER_SHELL
         if shell.any() and state.glare.strength > 0:

@@ -375,6 +375,7 @@ class GlEngine:
         t3 = self._sync()
 
         defines = {
+            "N_VIEWS": n,
             "N_LIGHTS": len(slot_lights),
             "N_LIVE": len(live),
             "N_MAT": len(self.scene.materials),
@@ -392,6 +393,10 @@ class GlEngine:
         units = self._bind_relight(
             prog, t, state, slot_lights, lights, origin, shadow_slots, cached
         )
+        if "u_inv_exposure" in prog:
+            inv = np.array([1.0 / v.exposure for v in views], dtype=np.float32)
+            prog["u_inv_exposure"].write(inv.tobytes())
+            prog["u_eye_width"].value = w
         target = t["relit_fbo"] if glare else t["final_fbo"]
         target.use()
         target.viewport = (0, 0, n * w, h)

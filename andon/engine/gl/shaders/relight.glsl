@@ -14,6 +14,8 @@ uniform sampler2D u_g1;         // normal, material
 uniform sampler2D u_g2;         // lightmap uv, object
 uniform vec3 u_tone;
 uniform int u_default_material;
+uniform int u_eye_width;
+uniform float u_inv_exposure[N_VIEWS];  // 1 / each view's exposure (f⁻¹(c) / exposure)
 #if N_CG > 0
 uniform vec3 u_virtual_e_cg[N_CG];     // f⁻¹(f(E estimate)) per CG object, lux
 #endif
@@ -38,9 +40,11 @@ void main() {
     vec3 captured = texelFetch(u_captured, px, 0).rgb * 255.0;
     vec4 g0 = texelFetch(u_g0, px, 0);
     int layer = int(g0.w + 0.5);
+    float inv_exposure = u_inv_exposure[min(px.x / u_eye_width, N_VIEWS - 1)];
     vec3 relit;
     if (layer == 0) {
-        relit = forward3(u_default_material, u_tone * inverse3(u_default_material, captured));
+        vec3 e0 = inverse3(u_default_material, captured) * inv_exposure;
+        relit = forward3(u_default_material, u_tone * e0);
     } else {
         vec4 g1 = texelFetch(u_g1, px, 0);
         vec4 g2 = texelFetch(u_g2, px, 0);
@@ -48,7 +52,7 @@ void main() {
         int obj = int(g2.z + 0.5);
         vec3 e;
         if (layer == 1) {
-            e = inverse3(m, captured);
+            e = inverse3(m, captured) * inv_exposure;
 #if N_CG > 0
         } else if (layer == 2) {
             e = u_virtual_e_cg[obj];
