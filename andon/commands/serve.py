@@ -24,6 +24,13 @@ def configure(parser: argparse.ArgumentParser) -> None:
         type=lambda s: tuple(x.strip() for x in s.split(",") if x.strip()),
         help="comma-separated origins allowed cross-site (default none; ANDON_CORS_ORIGINS)",
     )
+    parser.add_argument(
+        "--store",
+        help="where the lighting state, presets and scene records live: sqlite (default, "
+        "embedded in --data-dir) or a Redis URL such as redis://host:6379/0 shared by several "
+        "nodes, which then need one shared --data-dir for scene files (ANDON_STORE; see "
+        "docs/cluster.md)",
+    )
     parser.add_argument("--log-level", help="uvicorn log level (default info)")
 
 
@@ -44,6 +51,14 @@ def run(args: argparse.Namespace) -> int:
     note = settings.binding_note()
     if note:
         print(f"andon serve: {note}", flush=True)
+    if settings.shared_store:
+        from andon.server.settings import redact_url
+
+        print(
+            f"andon serve: shared store {redact_url(settings.store)} (key prefix "
+            f"{settings.store_prefix}), scene files in {settings.data_dir}",
+            flush=True,
+        )
     shown = f"[{host}]" if ":" in host else host
     print(f"andon serve: operator page at http://{shown}:{settings.port}/", flush=True)
     logging.basicConfig(

@@ -1,10 +1,13 @@
 """The app factory: `create_app(settings)` assembles the routers; its lifespan opens the
-store, starts the engine thread and the JPEG thread pool, activates the scene, and on exit
-closes every session and stops them in reverse order.
+store, starts the engine thread and the JPEG thread pool, activates the scene, follows a
+shared store's change feed (cluster.py), and on exit closes every session and stops them in
+reverse order.
 
 Start-up scene: ``settings.scene`` when given (imported into the store as the scene id
-named after its folder, replacing an older import, and activated with the state it had);
-else the store's active scene; else the embedded demo, built into ``<data_dir>/demo`` once.
+named after its folder, replacing an older import unless its files are the same, and
+activated with the state it had); else the store's active scene (with a shared store: the
+one the other nodes serve, joined as it is); else the embedded demo, built into
+``<data_dir>/demo`` once (with a shared store, in a private folder first).
 """
 
 from __future__ import annotations
@@ -35,6 +38,7 @@ from andon.server import (
     stream,
 )
 from andon.server.bundles import UploadError, UploadLimits
+from andon.server.cluster import Follower, StoreHealth
 from andon.server.control import ControlHub
 from andon.server.live import LiveState
 from andon.server.metrics import Metrics
@@ -44,7 +48,7 @@ from andon.server.services import Services
 from andon.server.sessions import CLOSE_SCENE_CHANGED, CLOSE_SHUTDOWN, SessionManager
 from andon.server.settings import Settings
 from andon.server.state import EditError
-from andon.server.store import SqliteStore, StoreError
+from andon.server.store import Store, StoreError, StoreUnavailable, open_store
 from andon.server.worker import EngineWorker, RendererFactory
 
 log = logging.getLogger("andon.server")
@@ -111,6 +115,16 @@ def _install_error_handlers(app: FastAPI) -> None:
     async def store_error(_: Request, exc: StoreError) -> JSONResponse:
         return _error(409, "conflict", str(exc), None)
 
+    @app.exception_handler(StoreUnavailable)
+    async def store_unavailable(request: Request, exc: StoreUnavailable) -> JSONResponse:
+        svc = getattr(request.app.state, "services", None)
+        if svc is not None:
+            svc.live.health.fail(exc.reason)
+        message = f"{exc}: nothing was changed; try again once the store answers"
+        if exc.unsure:
+            message = f"{exc}: the store may or may not have applied this change"
+        return _error(503, "store_unavailable", message, "store")
+
     @app.exception_handler(RequestValidationError)
     async def validation_error(_: Request, exc: RequestValidationError) -> JSONResponse:
         errors = exc.errors()
@@ -129,8 +143,11 @@ async def _startup_scene(svc: Services) -> None:
     if s.scene is not None:
         path = s.scene.parent if s.scene.is_file() else s.scene
         scene_id = slug(path.name)
-        await asyncio.to_thread(import_folder_sync, store, s.scene, scene_id, svc.limits)
-        await live.activate(scene_id, restore=True)
+        before = await asyncio.to_thread(store.get_scene, scene_id)
+        record = await asyncio.to_thread(import_folder_sync, store, s.scene, scene_id, svc.limits)
+        # other nodes must reload a scene whose files this import replaced: a new version
+        replaced = before is not None and record.created_at != before.created_at
+        await live.activate(scene_id, restore=not (store.shared and replaced))
         return
     active = await asyncio.to_thread(store.active_scene)
     if active is not None and await asyncio.to_thread(store.get_scene, active) is not None:
@@ -139,18 +156,32 @@ async def _startup_scene(svc: Services) -> None:
             return
         except InputError as exc:
             log.error("the stored active scene %s does not load (%s); using the demo", active, exc)
-    demo = s.data_dir / "demo"
+    await asyncio.to_thread(_import_demo, store, s.data_dir, svc.limits)
+    await live.activate("demo", restore=True)
 
-    def build() -> None:
-        from andon.engine.demo import build_demo
 
+def _import_demo(store: Store, data_dir: Path, limits: UploadLimits) -> None:
+    """Put the embedded demo scene into the store unless it is there. With a shared store
+    the demo is built in a private folder (nodes starting together never write one folder)."""
+    import shutil
+
+    from andon.engine.demo import build_demo
+
+    if store.get_scene("demo") is not None:
+        return
+    if not store.shared:
+        demo = data_dir / "demo"
         if not (demo / "scene.json").is_file():
             build_demo(demo)
+        import_folder_sync(store, demo, "demo", limits)
+        return
+    private = store.staging_dir()
+    try:
+        build_demo(private / "demo")
         if store.get_scene("demo") is None:
-            import_folder_sync(store, demo, "demo", svc.limits)
-
-    await asyncio.to_thread(build)
-    await live.activate("demo", restore=True)
+            import_folder_sync(store, private / "demo", "demo", limits)
+    finally:
+        shutil.rmtree(private, ignore_errors=True)
 
 
 def create_app(settings: Settings, *, renderer_factory: RendererFactory | None = None) -> FastAPI:
@@ -164,7 +195,8 @@ def create_app(settings: Settings, *, renderer_factory: RendererFactory | None =
         note = settings.binding_note()
         if note:
             log.warning(note)
-        store = await asyncio.to_thread(SqliteStore, settings.data_dir)
+        store = await asyncio.to_thread(open_store, settings)
+        health = StoreHealth(metrics, store.describe())
         pool = ThreadPoolExecutor(settings.jpeg_threads, thread_name_prefix="andon-jpeg")
         holder: dict[str, LiveState] = {}
         worker = EngineWorker(
@@ -173,7 +205,10 @@ def create_app(settings: Settings, *, renderer_factory: RendererFactory | None =
             renderer_factory,
             settings.frame_queue_size,
         )
-        live = LiveState(store, worker, metrics, settings.fade_step_s)
+        live = LiveState(store, worker, metrics, settings.fade_step_s, health)
+        follower = Follower(
+            store, live, health, settings.store_ping_s, settings.store_backoff_max_s
+        )
         holder["live"] = live
         hub = ControlHub()
         sessions = SessionManager(metrics, hub.publish)
@@ -203,11 +238,17 @@ def create_app(settings: Settings, *, renderer_factory: RendererFactory | None =
         worker.start()
         try:
             await _startup_scene(svc)
+            if store.shared:
+                follower.start()
             log.info(
-                "andon serving scene %s with the %s renderer", live.scene_id, worker.renderer_name
+                "andon serving scene %s with the %s renderer (store %s)",
+                live.scene_id,
+                worker.renderer_name,
+                store.describe(),
             )
             yield
         finally:
+            await follower.stop()
             async with live._lock:
                 live._stop_fade()
             await sessions.close_all(CLOSE_SHUTDOWN, "server shutting down")

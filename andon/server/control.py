@@ -11,6 +11,8 @@ another. Requests carry an ``id`` that the reply (``ack``, ``error``, ``pong``) 
     {"type": "ping", "id"}                                           → pong
 
 Edits need the operator token; a viewer token may subscribe. See docs/operator-guide.md.
+With a shared store, a node that cannot reach it answers edits with an error of code
+``store_unavailable`` naming the store and the reason (docs/cluster.md).
 """
 
 from __future__ import annotations
@@ -36,6 +38,8 @@ log = logging.getLogger("andon.server")
 router = APIRouter()
 
 COALESCE = {"state", "presets", "sessions", "scene"}
+# refusals that say nothing bad about the client (not counted towards closing it)
+QUIET_ERRORS = {"stale", "store_unavailable", "busy"}
 CLOSE_SLOW = 1008
 
 
@@ -144,8 +148,7 @@ async def handle(svc: Services, sub: Subscriber, msg: dict[str, Any]) -> dict[st
     if kind == "subscribe":
         for e in snapshot_events(svc):
             sub.send(e, key=e["type"])
-        if live.doc is not None:
-            sub.send({"type": "presets", "presets": await live.presets()}, key="presets")
+        await live.send_presets(lambda e: sub.send(e, key="presets"))
         return {"type": "subscribed", "id": rid, "you": sub.id, "role": sub.role}
     if kind in ("edit", "preset.save", "preset.recall", "preset.delete") and sub.role != "operator":
         return {
@@ -199,8 +202,7 @@ async def control(websocket: WebSocket) -> None:
     svc.hub.add(sub)
     for e in snapshot_events(svc):
         sub.send(e, key=e["type"])
-    if svc.live.doc is not None:
-        sub.send({"type": "presets", "presets": await svc.live.presets()}, key="presets")
+    await svc.live.send_presets(lambda e: sub.send(e, key="presets"))
     settings = svc.settings
     try:
         while True:
@@ -233,7 +235,7 @@ async def control(websocket: WebSocket) -> None:
                 reply = await handle(svc, sub, msg)
             except EditError as exc:
                 reply = {"type": "error", "id": rid, **exc.to_json()}
-                if exc.code == "stale":  # contention between operators, not a bad client
+                if exc.code in QUIET_ERRORS:  # contention or the store, not a bad client
                     sub.send(reply)
                     continue
                 now = time.monotonic()

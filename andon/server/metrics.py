@@ -11,7 +11,11 @@ Names (all prefixed ``andon_``):
 - ``sessions{role}`` — open stream sessions; ``control_subscribers`` — open control sockets;
 - ``state_version`` — the lighting state's version; ``edits_total{result}`` — accepted,
   stale, invalid, unknown, conflict; ``frame_queue_depth`` — frames waiting for the engine;
-- ``uploads_total{result}`` — scene uploads accepted or refused.
+- ``uploads_total{result}`` — scene uploads accepted or refused;
+- ``store_up`` — 1 while the store answers, 0 while this node is degraded (docs/cluster.md);
+  ``store_failures_total`` — failed store calls and (re)connection attempts;
+  ``store_resyncs_total{reason}`` — whole-state re-reads (start, reconnect, gap, conflict,
+  behind, recheck, heal); ``store_conflicts_total`` — commits another node won first.
 """
 
 from __future__ import annotations
@@ -70,6 +74,19 @@ class Metrics:
             "andon_frame_queue_depth", "Frames waiting for the engine thread", registry=r
         )
         self.uploads = Counter("andon_uploads", "Scene uploads", ["result"], registry=r)
+        self.store_up = Gauge(
+            "andon_store_up", "1 while the store answers, 0 while degraded", registry=r
+        )
+        self.store_failures = Counter(
+            "andon_store_failures", "Failed store calls and connection attempts", registry=r
+        )
+        self.store_resyncs = Counter(
+            "andon_store_resyncs", "Whole-state re-reads from the store", ["reason"], registry=r
+        )
+        self.store_conflicts = Counter(
+            "andon_store_conflicts", "Commits that another node won first", registry=r
+        )
+        self.store_up.set(1)
         for role in ("hmd", "observer"):
             self.sessions.labels(role)
             self.frames_received.labels(role)

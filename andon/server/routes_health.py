@@ -14,11 +14,18 @@ router = APIRouter(tags=["health"])
 
 @router.get("/api/health")
 async def health(request: Request) -> dict[str, Any]:
-    """200 with what is running: scene, renderer, state version, sessions, auth mode."""
+    """200 with what is running: scene, renderer, state version, sessions, auth mode, and
+    the store. A node that cannot reach its shared store still answers 200 (it keeps
+    serving streams with its last state) with ``status`` and ``store`` ``"degraded"`` and
+    the reason in ``store_error``; edits are refused there meanwhile (docs/cluster.md)."""
     svc = services_of(request)
     ready = svc.live.doc is not None
+    store = svc.live.health
+    status = "starting" if not ready else "ok" if store.ok else "degraded"
     return {
-        "status": "ok" if ready else "starting",
+        "status": status,
+        "store_kind": svc.store.kind,
+        **store.to_json(),
         "scene_id": svc.live.scene_id,
         "renderer": svc.worker.renderer_name,
         "state_version": svc.live.version,

@@ -26,6 +26,7 @@ async def _upload(
     svc = services_of(request)
     if scene_id is not None:
         check_scene_id(scene_id)
+    svc.live.require_store()
     try:
         upload = await receive_upload(request, svc.limits)
     except Exception:
@@ -112,6 +113,7 @@ async def activate_scene(request: Request, scene_id: str) -> dict[str, Any]:
 async def delete_scene(request: Request, scene_id: str) -> dict[str, Any]:
     """Delete a scene that is not active (409 for the active one)."""
     svc = services_of(request)
+    svc.live.require_store()
     try:
         deleted = await asyncio.to_thread(svc.store.delete_scene, scene_id)
     except StoreError as exc:

@@ -169,11 +169,26 @@ def store_upload_sync(
         shutil.rmtree(staging, ignore_errors=True)
 
 
+def same_files(a: Path, b: Path) -> bool:
+    """Whether folders `a` and `b` hold the same files with the same bytes."""
+    files_a = sorted(p.relative_to(a).as_posix() for p in a.rglob("*") if p.is_file())
+    files_b = sorted(p.relative_to(b).as_posix() for p in b.rglob("*") if p.is_file())
+    if files_a != files_b:
+        return False
+    for rel in files_a:
+        pa, pb = a / rel, b / rel
+        if pa.stat().st_size != pb.stat().st_size or pa.read_bytes() != pb.read_bytes():
+            return False
+    return True
+
+
 def import_folder_sync(
     store: Store, path: Path, scene_id: str, limits: UploadLimits
 ) -> SceneRecord:
     """Copy a bundle folder (or a scene.json's folder) into the store as `scene_id`
-    (replacing it), validating it first; files a bundle never holds are left behind."""
+    (replacing it), validating it first; files a bundle never holds are left behind. A
+    stored scene with the same files is kept as it is (nodes of a cluster started with one
+    ``--scene`` do not replace the folder under each other)."""
     folder = path.parent if path.is_file() else path
     staging = store.staging_dir()
     try:
@@ -190,6 +205,9 @@ def import_folder_sync(
             dst.parent.mkdir(parents=True, exist_ok=True)
             shutil.copyfile(src, dst)
         root, bundle = validate_staged(staging)
+        existing = store.get_scene(scene_id)
+        if existing is not None and same_files(root, existing.path):
+            return existing
         return store.put_scene(scene_id, bundle.scene.name, root, replace=True)
     finally:
         shutil.rmtree(staging, ignore_errors=True)

@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import ipaddress
 import os
+import re
 from collections.abc import Mapping
 from dataclasses import dataclass, fields, replace
 from pathlib import Path
@@ -56,6 +57,19 @@ class Settings:
     fade_step_s: float = 0.1
     preview_width: int = 160
     log_level: str = "info"
+    # store: "sqlite" (the embedded default in data_dir) or a Redis URL shared by several
+    # nodes (redis://host:6379/0, rediss://..., unix:///path?db=0); see docs/cluster.md
+    store: str = "sqlite"
+    store_prefix: str = "andon"  # Redis key prefix: one cluster (stage) per prefix
+    store_timeout_s: float = 2.0  # per Redis call: a node answers 503 rather than hang
+    store_ping_s: float = 1.0  # idle subscription check; a silent Redis is found within ~2×
+    store_backoff_max_s: float = 5.0  # reconnect back-off doubles from 0.1 s up to this
+    store_connect_s: float = 30.0  # how long start-up waits for the store to answer
+
+    @property
+    def shared_store(self) -> bool:
+        """True when the store is shared by several nodes (Redis)."""
+        return self.store != "sqlite"
 
     @property
     def auth_enabled(self) -> bool:
@@ -95,7 +109,17 @@ _INT_FIELDS = {f.name for f in fields(Settings) if f.type in ("int", int)}
 _FLOAT_FIELDS = {f.name for f in fields(Settings) if f.type in ("float", float)}
 
 # flags of `andon serve` (the most used settings); every Settings field also has its variable
-CLI_FIELDS = ("scene", "host", "port", "data_dir", "renderer", "operator_token", "viewer_token")
+CLI_FIELDS = (
+    "scene",
+    "host",
+    "port",
+    "data_dir",
+    "renderer",
+    "operator_token",
+    "viewer_token",
+    "store",
+)
+STORE_SCHEMES = ("redis://", "rediss://", "unix://")
 
 
 def _convert(name: str, raw: str) -> Any:
@@ -113,6 +137,8 @@ def _convert(name: str, raw: str) -> Any:
         return tuple(o.strip() for o in raw.split(",") if o.strip())
     if name in ("operator_token", "viewer_token"):
         return raw or None
+    if name == "store":
+        return raw or "sqlite"
     return raw
 
 
@@ -163,7 +189,27 @@ def validate(s: Settings) -> None:
     for name in positive:
         if getattr(s, name) < 1:
             raise InputError(f"expected a value ≥ 1, got {getattr(s, name)}", name)
-    for name in ("bad_window_s", "hello_timeout_s", "fade_step_s", "max_compression_ratio"):
+    if s.store != "sqlite" and not s.store.startswith(STORE_SCHEMES):
+        raise InputError(
+            f"expected sqlite or a Redis URL (redis://host:6379/0, rediss://..., unix://...), "
+            f"got {redact_url(s.store)!r}",
+            "store",
+        )
+    if not s.store_prefix or any(c in s.store_prefix for c in "{} \t\n"):
+        raise InputError(
+            f"expected a key prefix without spaces or braces, got {s.store_prefix!r}",
+            "store_prefix",
+        )
+    for name in (
+        "bad_window_s",
+        "hello_timeout_s",
+        "fade_step_s",
+        "max_compression_ratio",
+        "store_timeout_s",
+        "store_ping_s",
+        "store_backoff_max_s",
+        "store_connect_s",
+    ):
         if not getattr(s, name) > 0:
             raise InputError(f"expected a value > 0, got {getattr(s, name)}", name)
     if s.max_in_flight > 8:
@@ -171,3 +217,8 @@ def validate(s: Settings) -> None:
     for o in s.cors_origins:
         if o != "*" and not o.startswith(("http://", "https://")):
             raise InputError(f"expected an origin like https://host:port, got {o!r}", "cors")
+
+
+def redact_url(url: str) -> str:
+    """`url` with any password replaced by ``***`` (for logs, health and error messages)."""
+    return re.sub(r"^([a-z]+://[^:/@]*:)[^@]*@", r"\1***@", url)

@@ -54,14 +54,19 @@ MAX_CHANGE_RECORDS = 2048
 
 
 class EditError(Exception):
-    """A refused edit. code: ``invalid`` | ``unknown`` | ``conflict`` | ``stale``;
-    status: the HTTP status that goes with it; field: the offending field path."""
+    """A refused edit. code: ``invalid`` | ``unknown`` | ``conflict`` | ``stale`` |
+    ``store_unavailable`` (the shared store cannot be reached: nothing was applied, or, if
+    the message says so, it is unknown whether it was) | ``busy`` (other nodes kept
+    committing first); status: the HTTP status that goes with it; field: the offending
+    field path."""
 
     STATUS: ClassVar[dict[str, int]] = {
         "invalid": 422,
         "unknown": 404,
         "conflict": 409,
         "stale": 409,
+        "store_unavailable": 503,
+        "busy": 503,
     }
 
     def __init__(
