@@ -119,7 +119,7 @@ def test_andon_fit_material_imports_neither_gl_nor_web(tmp_path: Path) -> None:
     assert not {"moderngl", "fastapi", "uvicorn", "trimesh", "cv2"} & set(loaded)
 
 
-@pytest.mark.parametrize("package", ["andon.engine", "andon.client"])
+@pytest.mark.parametrize("package", ["andon.engine", "andon.client", "andon.server"])
 def test_every_public_name_resolves(package: str) -> None:
     import importlib
 

@@ -15,7 +15,9 @@ def configure(parser: argparse.ArgumentParser) -> None:
         "--data-dir", help="database and scene files (default ./andon-data; ANDON_DATA_DIR)"
     )
     parser.add_argument(
-        "--renderer", choices=("auto", "gl", "reference"), help="back end (default auto)"
+        "--renderer",
+        choices=("auto", "gl", "reference", "null"),
+        help="back end (default auto; null echoes the frames unrelit, for benchmarks)",
     )
     parser.add_argument("--operator-token", help="token for edits (ANDON_OPERATOR_TOKEN)")
     parser.add_argument("--viewer-token", help="token for streaming (ANDON_VIEWER_TOKEN)")
@@ -72,6 +74,8 @@ def run(args: argparse.Namespace) -> int:
         ws_max_size=2 * settings.max_frame_bytes + (1 << 20),
         ws="websockets-sansio",
         lifespan="on",
+        # the access log would print stream URLs with their ?token= query
+        access_log=False,
     )
     uvicorn.Server(config).run()
     return 0

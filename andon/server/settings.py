@@ -167,8 +167,8 @@ def load_settings(
 
 def validate(s: Settings) -> None:
     """InputError naming the setting whose value cannot work."""
-    if s.renderer not in ("auto", "gl", "reference"):
-        raise InputError(f"expected auto, gl or reference, got {s.renderer!r}", "renderer")
+    if s.renderer not in ("auto", "gl", "reference", "null"):
+        raise InputError(f"expected auto, gl, reference or null, got {s.renderer!r}", "renderer")
     if not 0 <= s.port <= 65535:
         raise InputError(f"expected a port in [0, 65535], got {s.port}", "port")
     positive = (

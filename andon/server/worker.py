@@ -14,6 +14,7 @@ return `concurrent.futures.Future` objects to be awaited with `asyncio.wrap_futu
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -97,20 +98,6 @@ class _Call:
     fn: Callable[[EngineScene], Any]
     future: Future[Any]
     needs_scene: bool = True
-
-
-def exposed_state(state: LightingState, exposure: float | None) -> LightingState:
-    """The state that relights a capture taken at `exposure` × the calibration exposure.
-
-    A camera that gathered k times the light reads back k times the illuminance, so the
-    real light's tone is divided by k: the relit frame is then at the calibration exposure
-    whatever the camera's auto-exposure did. (CG objects and emitter shells start from the
-    scene's real-illuminance estimate, and are scaled by the same 1/k.)
-    """
-    if exposure is None or exposure == 1.0:
-        return state
-    tone = tuple(t / exposure for t in state.tone)
-    return state.model_copy(update={"tone": tone})
 
 
 class EngineWorker:
@@ -275,21 +262,17 @@ class EngineWorker:
             if job.generation != scene.generation:
                 raise SceneChanged(f"scene changed to {scene.scene_id}")
             state = self._state_source()
-            images: list[NDArray[np.uint8] | None] = [None] * len(job.views)
-            groups: dict[float | None, list[int]] = {}
-            for i, e in enumerate(job.exposures):
-                groups.setdefault(None if e in (None, 1.0) else e, []).append(i)
-            for exposure, idx in groups.items():
-                out = scene.renderer.relight(
-                    [job.views[i] for i in idx], exposed_state(state, exposure)
-                )
-                for i, img in zip(idx, out, strict=True):
-                    images[i] = img
+            # the engine reads each view's pixels back at that view's exposure (View.exposure)
+            views = [
+                dataclasses.replace(v, exposure=e) if e not in (None, 1.0) else v
+                for v, e in zip(job.views, job.exposures, strict=True)
+            ]
+            images = scene.renderer.relight(views, state)
             done = time.perf_counter()
             self.frames_rendered += 1
             job.future.set_result(
                 RenderResult(
-                    [im for im in images if im is not None],
+                    list(images),
                     state.version,
                     (started - job.enqueued) * 1e3,
                     (done - started) * 1e3,
