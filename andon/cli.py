@@ -28,6 +28,8 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "client": ("client", "stream stereo frames and poses to the service, show the relit frames"),
     "gl-info": ("gl_info", "report the OpenGL context the engine gets (renderer, limits)"),
     "bench": ("bench", "speed against error of the engine's settings, with baselines"),
+    "bake": ("bake", "bake area lights into lightmaps with Radiance"),
+    "truth": ("truth", "render one view in Radiance as ground truth beside the real-time result"),
 }
 
 
