@@ -21,7 +21,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--ab", type=int, help="ambient bounces (0 = direct light only)")
     parser.add_argument("--ad", type=int, help="ambient divisions")
-    parser.add_argument("--as", dest="as_", type=int, help="ambient super-samples")
+    parser.add_argument("--as", dest="as_", type=int, metavar="AS", help="ambient super-samples")
     parser.add_argument("--aa", type=float, help="ambient accuracy (0 = no irradiance cache)")
     parser.add_argument("--ar", type=int, help="ambient resolution")
     parser.add_argument("--lw", type=float, help="limit weight")

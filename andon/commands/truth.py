@@ -22,7 +22,7 @@ def configure(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--ab", type=int, help="ambient bounces")
     parser.add_argument("--ad", type=int, help="ambient divisions")
-    parser.add_argument("--as", dest="as_", type=int, help="ambient super-samples")
+    parser.add_argument("--as", dest="as_", type=int, metavar="AS", help="ambient super-samples")
     parser.add_argument("--aa", type=float, help="ambient accuracy")
     parser.add_argument("--ar", type=int, help="ambient resolution")
     parser.add_argument("--lw", type=float, help="limit weight")

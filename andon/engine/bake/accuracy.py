@@ -300,9 +300,16 @@ class Setting:
 def convergence_settings() -> list[Setting]:
     """The settings the convergence study compares (docs/baking.md)."""
     return [
-        Setting("direct only (-ab 0)", PRESETS["medium"].with_options(ab=0)),
+        Setting("direct only", PRESETS["medium"].with_options(ab=0)),
+        Setting(
+            "2 bounces",
+            BakeSettings(ab=2, ad=256, as_=64, aa=0.2, ar=128, lw=2e-3, ds=0.1),
+        ),
         Setting("draft", PRESETS["draft"]),
-        Setting("-ab 2 -ad 512", PRESETS["medium"].with_options(ab=2, ad=512, as_=128)),
+        Setting(
+            "3 bounces, many divisions",
+            BakeSettings(ab=3, ad=1024, as_=256, aa=0.1, ar=256, lw=5e-4, ds=0.02),
+        ),
         Setting("medium (default)", PRESETS["medium"]),
         Setting("high", PRESETS["high"]),
     ]
@@ -326,6 +333,10 @@ def bake_lantern(
     lm = bundle.lightmaps["lantern"][0][1]
     samples = bundle_samples(bundle, result.width, result.height)
     return samples.values_at(lm), result.seconds, result.texels
+
+
+def _settings_tag(s: BakeSettings) -> str:
+    return "_".join(f"{k}{v:g}" for k, v in s.as_dict().items())
 
 
 def lightmap_error(values: F64, reference: F64) -> dict[str, float]:
@@ -352,7 +363,17 @@ def convergence(
 ) -> dict[str, Any]:
     """Bake the demo lantern with each setting and with `reference`; error against time."""
     scene = demo_lantern(work, resolution)
-    ref_values, ref_seconds, texels = bake_lantern(scene, reference, processes)
+    cached = work / f"reference_{resolution}_{_settings_tag(reference)}.npz"
+    if cached.is_file():  # a kept work folder reuses its (expensive) reference bake
+        data = np.load(cached)
+        ref_values, ref_seconds, texels = (
+            data["values"],
+            float(data["seconds"]),
+            int(data["texels"]),
+        )
+    else:
+        ref_values, ref_seconds, texels = bake_lantern(scene, reference, processes)
+        np.savez(cached, values=ref_values, seconds=ref_seconds, texels=texels)
     rows = []
     for s in settings or convergence_settings():
         values, seconds, _ = bake_lantern(scene, s.settings, processes)
@@ -496,28 +517,27 @@ def _opts(s: dict[str, float]) -> str:
 
 
 def run_all(work: Path, quick: bool = False, processes: int | None = None) -> dict[str, Any]:
-    """Every check; `quick` uses a coarse demo lightmap and a cheaper reference."""
+    """Every check; `quick` bakes the demo lightmap at 32² texels instead of 64²."""
     from andon.engine.demo import downlight_ies
 
     ies = work / "downlight.ies"
     work.mkdir(parents=True, exist_ok=True)
     ies.write_text(downlight_ies(), newline="")
-    reference = REFERENCE_SETTINGS
-    if quick:
-        reference = PRESETS["high"].with_options(ab=5)
     return {
         "sphere": sphere_closed_form(work, 64),
         "point": point_light_agreement(work, 64, ies),
         "views": view_path_agreement(work, 64),
         "convergence": convergence(
-            work, 32 if quick else 64, reference=reference, processes=processes
+            work, 32 if quick else 64, reference=REFERENCE_SETTINGS, processes=processes
         ),
     }
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="coarse lightmap, cheaper reference")
+    parser.add_argument(
+        "--quick", action="store_true", help="demo lightmap at 32² texels instead of 64²"
+    )
     parser.add_argument("--json", action="store_true", help="print the results as JSON")
     parser.add_argument("--processes", type=int, help="rtrace processes (default: all cores)")
     parser.add_argument("--keep", help="work folder to keep (default: a temporary one)")

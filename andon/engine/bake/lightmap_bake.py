@@ -105,12 +105,12 @@ class BakeSettings:
     is 0 (`-dj 0`), every source is tested (`-dt 0 -dc 1`), no ambient value (`-av 0 0 0`).
     """
 
-    ab: int = 3
-    ad: int = 1024
-    as_: int = 256
-    aa: float = 0.1
-    ar: int = 256
-    lw: float = 5e-4
+    ab: int = 5
+    ad: int = 512
+    as_: int = 128
+    aa: float = 0.15
+    ar: int = 128
+    lw: float = 1e-4
     ds: float = 0.02
 
     def __post_init__(self) -> None:
@@ -181,11 +181,13 @@ class BakeSettings:
         return replace(self, **values)
 
 
-# The presets of `andon bake --quality`, measured on the demo room in docs/baking.md.
+# The presets of `andon bake --quality`, measured on the demo room in docs/baking.md: in a
+# bright room the missing bounces, not the number of divisions, dominate the error, so every
+# preset spends on bounces first.
 PRESETS: dict[str, BakeSettings] = {
-    "draft": BakeSettings(ab=2, ad=256, as_=64, aa=0.2, ar=128, lw=2e-3, ds=0.1),
-    "medium": BakeSettings(),
-    "high": BakeSettings(ab=5, ad=2048, as_=512, aa=0.07, ar=512, lw=1e-4, ds=0.02),
+    "draft": BakeSettings(ab=3, ad=256, as_=64, aa=0.2, ar=64, lw=1e-3, ds=0.1),
+    "medium": BakeSettings(ab=5, ad=512, as_=128, aa=0.15, ar=128, lw=1e-4, ds=0.02),
+    "high": BakeSettings(ab=6, ad=1024, as_=256, aa=0.1, ar=256, lw=5e-5, ds=0.02),
 }
 # The high-quality reference the accuracy study measures the presets against.
 REFERENCE_SETTINGS = BakeSettings(ab=6, ad=2048, as_=512, aa=0.05, ar=512, lw=1e-5, ds=0.01)
