@@ -86,15 +86,22 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
         "N_CG": 1,
         "N_BAKED": 1,
         "N_CACHED": 1,
+        "N_TABLE_ROWS": 3,
         "LUT_SIZE": 64,
     }
+    slots = {"SLOT_KINDS": "1, 2", "SLOT_SHADOWS": "1, 2", "SLOT_IES": "1, 0"}
     for k in range(len(flags) + 1):
         defines = dict(base, **{f: True for f in flags[:k]})
         build_program(gl.ctx, "relight.glsl", defines).release()
+        build_program(gl.ctx, "relight.glsl", dict(defines, **slots)).release()
+        for layer in (1, 2):
+            build_program(gl.ctx, "forward.glsl", dict(defines, LAYER=layer, **slots)).release()
+        build_program(gl.ctx, "shell.glsl", dict(defines, FORWARD=True, **slots)).release()
+        build_program(gl.ctx, "background.glsl", defines).release()
     build_program(
         gl.ctx, "relight.glsl", dict(base, N_LIGHTS=0, N_LIVE=0, N_CG=0, N_BAKED=0, N_CACHED=0)
     ).release()
-    for name in ("gbuffer.glsl", "shell.glsl", "downsample.glsl"):
+    for name in ("gbuffer.glsl", "shell.glsl", "downsample.glsl", "depth.glsl"):
         build_program(gl.ctx, name).release()
     build_program(gl.ctx, "shadow.glsl", {"PARABOLOID": True}).release()
     build_program(gl.ctx, "shadow.glsl").release()
@@ -110,7 +117,7 @@ def test_shader_errors_name_the_file(gl: GlContext) -> None:
     with pytest.raises(
         GlError,
         match=r"(?s)relight.glsl .*N_MAT.*files: 0 = relight.glsl, 1 = fullscreen.glsl, "
-        r"2 = response.glsl",
+        r"2 = shade.glsl, 3 = response.glsl",
     ):
         build_program(gl.ctx, "relight.glsl", {"N_LIGHTS": 1})  # N_MAT missing
 
@@ -328,6 +335,7 @@ def test_stereo_pair_in_one_submission_matches_single_views(
     bundle = load_bundle(scene)
     img = np.full((INTR.height, INTR.width, 3), 70, np.uint8)
     with GlEngine(bundle, context=gl) as engine:
+        engine.relight([View(img, INTR, left)], state)  # lights still from here on
         pair = engine.relight([View(img, INTR, left), View(img, INTR, right)], state)
         single = [engine.relight([View(img, INTR, p)], state)[0] for p in (left, right)]
     for a, b in zip(pair, single, strict=True):
@@ -346,9 +354,11 @@ def test_still_lights_reuse_their_shadow_tiles(gl: GlContext, make_bundle: Bundl
         engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot)))
         assert engine.stats.shadow_tiles_rendered == 7  # a cube map and a spot tile
         engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=1))
+        assert engine.stats.shadow_tiles_rendered == 7  # still now: full resolution
+        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=2))
         assert engine.stats.shadow_tiles_rendered == 0
         moved = spot.model_copy(update={"position": (-1.0, 0.1, 1.5)})
-        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, moved), version=2))
+        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, moved), version=3))
         assert engine.stats.shadow_tiles_rendered == 1
         assert engine.stats.variant["HAS_SHADOWS"] is True
         engine.relight(
@@ -357,6 +367,13 @@ def test_still_lights_reuse_their_shadow_tiles(gl: GlContext, make_bundle: Bundl
         )
         assert engine.stats.variant["HAS_SHADOWS"] is False
         assert engine.stats.glare is False
+    settings = GpuSettings(shadow_moving_resolution=0)  # moving lights at full resolution
+    with GlEngine(bundle, settings, context=gl) as engine:
+        for version, tiles in ((0, 7), (1, 0)):
+            engine.relight(
+                [View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=version)
+            )
+            assert engine.stats.shadow_tiles_rendered == tiles
 
 
 def test_culled_lights_provably_change_nothing(gl: GlContext, make_bundle: BundleMaker) -> None:
@@ -404,6 +421,32 @@ def test_demo_scene_agrees_for_both_eyes(gl: GlContext, tmp_path: Path) -> None:
                 a = compare(o, r, v, state, ref)
                 assert a.unexplained <= 0.0005 * o.shape[0] * o.shape[1], a
                 assert a.interior_within_1 >= 0.999, a
+
+
+def test_forward_and_deferred_paths_agree_on_every_pixel(gl: GlContext, tmp_path: Path) -> None:
+    """The forward path (depth pre-pass, shading while rasterising, glare only around the
+    emitters) and the G-buffer path compute the same formula: within 1 code everywhere, on
+    the demo scene with every feature — table and power materials, CG objects, the shell and
+    its glare, IES, shadows, the baked lantern, the illuminance map — still and moving."""
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    ref = ReferenceRelighter(bundle)
+    rig = bundle.scene.rig("hmd")
+    path = bundle.scene.camera_paths[0]
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    forward = GlEngine(bundle, GpuSettings(forward=True), context=gl)
+    deferred = GlEngine(bundle, GpuSettings(forward=False), context=gl)
+    with forward, deferred:
+        for k, t in enumerate((1.0, 1.0, 1.0, 1.5, 2.0)):
+            poses = view_poses(rig, path_pose(path, t))
+            views = [View(ref.capture(intr, p), intr, p) for p in poses]
+            state = demo_state(t, version=k)
+            a = forward.relight(views, state)
+            b = deferred.relight(views, state)
+            assert forward.stats.glare, "the fairy's glare is in view"
+            for x, y in zip(a, b, strict=True):
+                assert np.abs(x.astype(int) - y.astype(int)).max() <= 1
 
 
 def test_close_is_idempotent_and_thread_checked(gl: GlContext, make_bundle: BundleMaker) -> None:

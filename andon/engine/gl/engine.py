@@ -38,6 +38,77 @@ from andon.engine.reference import View
 
 AnyLight = PointLight | SpotLight | Emitter
 KIND_CODE = {"point": 0.0, "spot": 1.0, "emitter": 2.0}
+# one texture unit per sampler name, the same in every program, so a frame binds each
+# texture once and every pass of the frame finds it
+TEXTURE_UNITS = {
+    "u_captured": 0,
+    "u_g0": 1,
+    "u_g1": 2,
+    "u_g2": 3,
+    "u_lut": 4,
+    "u_inverse": 5,
+    "u_ies": 6,
+    "u_shadow": 7,
+    "u_cached": 8,
+    "u_baked": 9,
+}
+
+
+@dataclass(frozen=True)
+class _Camera:
+    """One view's matrices for a frame (positions relative to the frame origin)."""
+
+    view: View
+    origin: NDArray[np.float64]
+    clip_from_origin: NDArray[np.float64]
+    clip_from_anchor: NDArray[np.float64]
+    anchor_rel: NDArray[np.float64]
+    eye_rel: NDArray[np.float64]
+    forward: NDArray[np.float64]
+    near: float
+    far: float
+
+
+def _slot_defines(lights: Sequence[AnyLight], shadow_slots: dict[str, Any]) -> dict[str, str]:
+    """Each slot's light kind, shadow kind and IES use as shader defines (lights.glsl)."""
+    if not lights:
+        return {}
+    kinds, shadows, ies = [], [], []
+    for light in lights:
+        slot = shadow_slots.get(light.id)
+        kinds.append(str(int(KIND_CODE[light.kind])))
+        shadows.append("0" if slot is None else str(int(slot.kind)))
+        ies.append("1" if light.ies is not None else "0")
+    return {
+        "SLOT_KINDS": ", ".join(kinds),
+        "SLOT_SHADOWS": ", ".join(shadows),
+        "SLOT_IES": ", ".join(ies),
+    }
+
+
+def _grow(
+    rect: tuple[int, int, int, int], by: int, x_offset: int, w: int, h: int, align: int
+) -> tuple[int, int, int, int]:
+    """`rect` (x0, y0, x1, y1 within one eye) grown by `by` pixels, clamped to the eye,
+    aligned outwards to multiples of `align`, as (x, y, width, height) in the side-by-side
+    frame whose eye starts at `x_offset`."""
+    x0 = max(0, (rect[0] - by) // align * align)
+    y0 = max(0, (rect[1] - by) // align * align)
+    x1 = min(w, -(-(rect[2] + by) // align) * align)
+    y1 = min(h, -(-(rect[3] + by) // align) * align)
+    return (x_offset + x0, y0, x1 - x0, y1 - y0)
+
+
+@dataclass(frozen=True)
+class _ForwardPrograms:
+    """(program, vertex array, first vertex, count) per triangle group; (program, vertex
+    array) of the shells and of the background."""
+
+    groups: list[tuple[Any, Any, int, int]]
+    # the same in the opposite order, triangles too (the shading pass: see _shade_forward)
+    reversed_groups: list[tuple[Any, Any, int, int]]
+    shell: tuple[Any, Any]
+    background: tuple[Any, Any]
 
 
 @dataclass
@@ -104,8 +175,10 @@ class GlEngine:
             self._shell_prog, [(self.gpu.cube, "3f", "in_corner")]
         )
         self._relight: dict[tuple[Any, ...], tuple[Any, Any]] = {}
+        self._reversed: dict[tuple[Any, ...], Any] = {}  # forward.glsl over reversed triangles
         self._relight_named: dict[str, tuple[Any, Any]] = {}
         self._last_target: dict[str, Any] | None = None
+        self._last_frame: tuple[list[_Camera], list[AnyLight], int, int] | None = None
         self._targets: dict[tuple[int, int, bool], dict[str, Any]] = {}
         self._virtual_cg = self._virtual_cg_illuminance()
         self.illum: IlluminanceMap | None = None
@@ -140,22 +213,47 @@ class GlEngine:
             t["depth"] = ctx.depth_renderbuffer(size)
             t["gfbo"] = ctx.framebuffer(t["g"], t["depth"])
             t["final"] = ctx.renderbuffer(size, 4, dtype="f1")
-            t["final_fbo"] = ctx.framebuffer([t["final"]])
+            forward = self.settings.forward
+            t["final_fbo"] = ctx.framebuffer([t["final"]], t["depth"] if forward else None)
             if glare:
                 dtype = "f2" if self.settings.half_float else "f4"
                 t["relit"] = ctx.texture(size, 4, dtype=dtype)
                 t["layer"] = ctx.texture(size, 4, dtype=dtype)
                 for x in (t["relit"], t["layer"]):
                     x.filter = (ctx.NEAREST, ctx.NEAREST)
-                t["relit_fbo"] = ctx.framebuffer([t["relit"], t["layer"]])
+                if forward:
+                    t["relit_fbo"] = ctx.framebuffer([t["relit"]], t["depth"])
+                    t["layer_fbo"] = ctx.framebuffer([t["layer"]], t["depth"])
+                else:
+                    t["relit_fbo"] = ctx.framebuffer([t["relit"], t["layer"]])
             self._targets[key] = t
         return self._targets[key]
 
-    def _relight_program(self, defines: dict[str, Any]) -> tuple[Any, Any]:
-        key = tuple(sorted(defines.items()))
+    def _relight_program(
+        self, defines: dict[str, Any], name: str = "relight.glsl"
+    ) -> tuple[Any, Any]:
+        """A program of `name` with `defines` and its vertex array (cached per variant)."""
+        key = (name, *sorted(defines.items()))
         if key not in self._relight:
-            prog = build_program(self.ctx, "relight.glsl", defines)
-            self._relight[key] = (prog, self.ctx.vertex_array(prog, []))
+            prog = build_program(self.ctx, name, defines)
+            layout: list[tuple[Any, ...]]
+            if name == "forward.glsl":
+                layout = [
+                    (self.gpu.vbo, "3f 3f 2f 3f", "in_position", "in_normal", "in_uv", "in_ids")
+                ]
+            elif name == "shell.glsl":
+                layout = [(self.gpu.cube, "3f", "in_corner")]
+            elif name == "depth.glsl":
+                layout = [(self.gpu.vbo, "3f 32x", "in_position")]
+            else:
+                layout = []
+            # a variant may not read every attribute (CG objects have no lightmap uv)
+            vao = self.ctx.vertex_array(prog, layout, skip_errors=True)
+            self._relight[key] = (prog, vao)
+            if name == "forward.glsl":
+                self._reversed[key] = self.ctx.vertex_array(
+                    prog, layout, self.gpu.reversed_ibo, 4, skip_errors=True
+                )
         return self._relight[key]
 
     # -- per frame -----------------------------------------------------------------------
@@ -211,7 +309,7 @@ class GlEngine:
                 0.0 if slot is None else slot.far,
                 0.0 if slot is None else slot.tan_half,
                 0.0,
-                0.0,
+                0.0 if slot is None else float(slot.resolution),
             )
         return out.astype(np.float32)
 
@@ -240,7 +338,12 @@ class GlEngine:
         def render_one(light_id: str, prog: Any) -> dict[str, Any]:
             light = by_id[light_id]
             slots = {light_id: shadow_slots[light_id]} if light_id in shadow_slots else {}
-            defines = {"N_LIGHTS": 1, "HAS_IES": light.ies is not None, "HAS_SHADOWS": bool(slots)}
+            defines = {
+                "N_LIGHTS": 1,
+                "HAS_IES": light.ies is not None,
+                "HAS_SHADOWS": bool(slots),
+                **_slot_defines([light], slots),
+            }
             if prog is None:
                 return defines
             uniforms = self._light_uniforms([light], self.gpu.anchor, slots)
@@ -318,10 +421,14 @@ class GlEngine:
 
     def gbuffer(self) -> list[NDArray[np.float32]]:
         """The last frame's G-buffer as (h, n·w, 4) float32 arrays: position (relative to the
-        first view) and layer, normal and material, uv and object."""
-        if self._last_target is None:
+        first view) and layer, normal and material, uv and object. The forward path renders
+        it on request (its frames need none)."""
+        if self._last_target is None or self._last_frame is None:
             raise RuntimeError("no frame has been relit yet")
         t = self._last_target
+        if self.settings.forward:
+            cameras, slot_lights, eye_w, eye_h = self._last_frame
+            self._render_gbuffer(cameras, slot_lights, t, eye_w, eye_h)
         w, h = t["g"][0].size
         return [np.frombuffer(g.read(), dtype=np.float32).reshape(h, w, 4) for g in t["g"]]
 
@@ -371,9 +478,6 @@ class GlEngine:
         slot_lights += [e for e in shells if e not in emitters]
         t2 = self._sync()
 
-        self._render_gbuffer(views, slot_lights, t, origin, w, h)
-        t3 = self._sync()
-
         defines = {
             "N_VIEWS": n,
             "N_LIGHTS": len(slot_lights),
@@ -383,33 +487,52 @@ class GlEngine:
             "N_BAKED": len(self.gpu.baked_ids),
             "N_CACHED": int(bool(cached)),
             "HAS_TABLE": self.gpu.has_table,
+            "N_TABLE_ROWS": self.gpu.table_rows,
             "LUT_SIZE": self.settings.lut_size,
             "HAS_IES": any(x.ies for x in lights),
             "HAS_SHADOWS": bool(shadow_slots),
             "GLARE": glare,
+            **_slot_defines(slot_lights, shadow_slots),
         }
         stats.variant = defines
-        prog, vao = self._relight_program(defines)
-        units = self._bind_relight(
-            prog, t, state, slot_lights, lights, origin, shadow_slots, cached
-        )
-        if "u_inv_exposure" in prog:
-            inv = np.array([1.0 / v.exposure for v in views], dtype=np.float32)
-            prog["u_inv_exposure"].write(inv.tobytes())
-            prog["u_eye_width"].value = w
-        target = t["relit_fbo"] if glare else t["final_fbo"]
-        target.use()
-        target.viewport = (0, 0, n * w, h)
-        ctx.disable(ctx.DEPTH_TEST)
-        vao.render(vertices=3)
-        del units
-        t4 = self._sync()
-
-        if glare:
-            sx, sy = sigma_pixels(state.glare.sigma, views[0].intrinsics)
-            self.glare.run(
-                t["relit"], t["layer"], w, (sx, sy), state.glare.strength, t["final_fbo"]
+        cameras = self._cameras(views, origin)
+        self._last_frame = (cameras, slot_lights, w, h)
+        if self.settings.forward:
+            programs = self._forward_programs(defines)
+            self._depth_prepass(cameras, t, w, h)
+            t3 = self._sync()
+            uniforms = self._frame_uniforms(
+                t, state, slot_lights, lights, origin, shadow_slots, cached
             )
+            for prog, *_ in (*programs.groups, programs.shell, programs.background):
+                self._apply(prog, uniforms)
+            self._shade_forward(
+                programs, cameras, slot_lights, t["final_fbo"], w, h, first_pass=True
+            )
+            t4 = self._sync()
+            if glare:
+                self._glare_forward(programs, cameras, slot_lights, t, state, w, h)
+        else:
+            self._render_gbuffer(cameras, slot_lights, t, w, h)
+            t3 = self._sync()
+            prog, vao = self._relight_program(defines)
+            self._apply(
+                prog,
+                self._frame_uniforms(t, state, slot_lights, lights, origin, shadow_slots, cached),
+            )
+            inv = np.array([1.0 / v.exposure for v in views], dtype=np.float32)
+            self._apply(prog, {"u_inv_exposure": inv.tobytes(), "u_eye_width": w})
+            target = t["relit_fbo"] if glare else t["final_fbo"]
+            target.use()
+            target.viewport = (0, 0, n * w, h)
+            ctx.disable(ctx.DEPTH_TEST)
+            vao.render(vertices=3)
+            t4 = self._sync()
+            if glare:
+                sx, sy = sigma_pixels(state.glare.sigma, views[0].intrinsics)
+                self.glare.run(
+                    t["relit"], t["layer"], w, (sx, sy), state.glare.strength, t["final_fbo"]
+                )
         t5 = self._sync()
         raw = t["final_fbo"].read(components=3, dtype="f1")
         image = np.frombuffer(raw, dtype=np.uint8).reshape(h, n * w, 3)
@@ -425,53 +548,277 @@ class GlEngine:
         self.stats = stats
         return out
 
+    def _cameras(self, views: Sequence[View], origin: NDArray[np.float64]) -> list[_Camera]:
+        """Each view's matrices, positions relative to the frame origin."""
+        anchor_rel = self.gpu.anchor - origin
+        near, far = self._depth_range(views)
+        translate = np.eye(4)
+        translate[:3, 3] = anchor_rel
+        out = []
+        for v in views:
+            eye_rel = np.asarray(v.pose.position, dtype=np.float64) - origin
+            r = v.pose.rotation
+            view = np.eye(4)
+            view[:3, :3] = r.T
+            view[:3, 3] = -r.T @ eye_rel
+            clip_from_origin = gl_projection(v.intrinsics, near, far) @ view
+            out.append(
+                _Camera(
+                    view=v,
+                    origin=origin,
+                    clip_from_origin=clip_from_origin,
+                    clip_from_anchor=clip_from_origin @ translate,
+                    anchor_rel=anchor_rel,
+                    eye_rel=eye_rel,
+                    forward=r[:, 2],
+                    near=near,
+                    far=far,
+                )
+            )
+        return out
+
+    def _geometry_uniforms(self, prog: Any, cam: _Camera) -> None:
+        prog["u_clip_from_anchor"].write(cam.clip_from_anchor.T.astype(np.float32).tobytes())
+        if "u_anchor_to_origin" in prog:
+            prog["u_anchor_to_origin"].value = tuple(cam.anchor_rel.astype(np.float32))
+
+    def _draw_shells(
+        self,
+        prog: Any,
+        vao: Any,
+        cam: _Camera,
+        slot_lights: list[AnyLight],
+    ) -> None:
+        for slot, light in enumerate(slot_lights):
+            if not isinstance(light, Emitter):
+                continue
+            centre = np.asarray(light.position, dtype=np.float64) - cam.origin
+            prog["u_sphere"].value = (*centre.astype(np.float32), light.shell_radius)
+            prog["u_clip_from_origin"].write(cam.clip_from_origin.T.astype(np.float32).tobytes())
+            prog["u_eye"].value = tuple(cam.eye_rel.astype(np.float32))
+            prog["u_forward"].value = tuple(cam.forward.astype(np.float32))
+            prog["u_depth"].value = (cam.near, cam.far)
+            if "u_material" in prog:  # not in the depth-only variant
+                prog["u_material"].value = float(self.scene.material_index(light.shell_material))
+                prog["u_slot"].value = float(slot)
+            vao.render()
+
     def _render_gbuffer(
         self,
-        views: Sequence[View],
+        cameras: list[_Camera],
         slot_lights: list[AnyLight],
         t: dict[str, Any],
-        origin: NDArray[np.float64],
         w: int,
         h: int,
     ) -> None:
         ctx = self.ctx
         fbo = t["gfbo"]
         fbo.use()
-        fbo.viewport = (0, 0, len(views) * w, h)
+        fbo.viewport = (0, 0, len(cameras) * w, h)
         fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         ctx.enable(ctx.DEPTH_TEST)
         ctx.disable(ctx.CULL_FACE)
-        anchor_rel = self.gpu.anchor - origin
-        near, far = self._depth_range(views)
-        for i, v in enumerate(views):
+        for i, cam in enumerate(cameras):
             fbo.viewport = (i * w, 0, w, h)
-            eye_rel = np.asarray(v.pose.position, dtype=np.float64) - origin
-            r = v.pose.rotation
-            view = np.eye(4)
-            view[:3, :3] = r.T
-            view[:3, 3] = -r.T @ eye_rel
-            proj = gl_projection(v.intrinsics, near, far)
-            clip_from_origin = proj @ view
-            translate = np.eye(4)
-            translate[:3, 3] = anchor_rel
-            clip_from_anchor = clip_from_origin @ translate
-            p = self._gbuffer_prog
-            p["u_clip_from_anchor"].write(clip_from_anchor.T.astype(np.float32).tobytes())
-            p["u_anchor_to_origin"].value = tuple(anchor_rel.astype(np.float32))
+            self._geometry_uniforms(self._gbuffer_prog, cam)
             self._gbuffer_vao.render()
-            s = self._shell_prog
-            for slot, light in enumerate(slot_lights):
-                if not isinstance(light, Emitter):
+            self._draw_shells(self._shell_prog, self._shell_vao, cam, slot_lights)
+
+    # -- the forward path ------------------------------------------------------------------
+
+    def _forward_programs(self, defines: dict[str, Any]) -> _ForwardPrograms:
+        """The forward path's programs for this frame's variant: one per triangle group
+        (layer, table materials or not) with its vertex range, the shells', the background's."""
+        base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
+        groups = []
+        reversed_groups = []
+        n = self.gpu.n_vertices
+        for (layer, table), (first, count) in self.gpu.draws.items():
+            d = dict(base, LAYER=layer, HAS_TABLE=table)
+            prog, vao = self._relight_program(d, "forward.glsl")
+            groups.append((prog, vao, first, count))
+            rev = self._reversed[("forward.glsl", *sorted(d.items()))]
+            reversed_groups.append((prog, rev, n - first - count, count))
+        reversed_groups.reverse()
+        shell = self._relight_program(dict(base, FORWARD=True), "shell.glsl")
+        default = self.scene.material_index(self.scene.default_material)
+        background = self._relight_program(
+            {
+                "N_MAT": base["N_MAT"],
+                "HAS_TABLE": self.gpu.is_table_material(default),
+                "N_TABLE_ROWS": base["N_TABLE_ROWS"],
+                "LUT_SIZE": base["LUT_SIZE"],
+            },
+            "background.glsl",
+        )
+        return _ForwardPrograms(groups, reversed_groups, shell, background)
+
+    def _depth_prepass(self, cameras: list[_Camera], t: dict[str, Any], w: int, h: int) -> None:
+        """Depth of the nearest surface or CG object per pixel, nothing else (shells write
+        their own depth in the first shading pass: they are small)."""
+        ctx = self.ctx
+        fbo = t["final_fbo"]
+        fbo.color_mask = (False, False, False, False)
+        fbo.depth_mask = True
+        fbo.use()
+        fbo.viewport = (0, 0, len(cameras) * w, h)
+        fbo.clear(depth=1.0)
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.depth_func = "<"
+        ctx.disable(ctx.CULL_FACE)
+        prog, vao = self._relight_program({}, "depth.glsl")
+        for i, cam in enumerate(cameras):
+            fbo.viewport = (i * w, 0, w, h)
+            self._geometry_uniforms(prog, cam)
+            vao.render()
+        fbo.color_mask = (True, True, True, True)
+
+    def _shade_forward(
+        self,
+        programs: _ForwardPrograms,
+        cameras: list[_Camera],
+        slot_lights: list[AnyLight],
+        fbo: Any,
+        w: int,
+        h: int,
+        rects: list[tuple[int, int, int, int] | None] | None = None,
+        codes: bool = False,
+        shells_only: bool = False,
+        first_pass: bool = False,
+    ) -> None:
+        """Shade every visible pixel into `fbo` (8-bit, or unclipped codes with `codes`),
+        only inside each view's `rects` entry (x, y, w, h in the side-by-side frame) when
+        given, only the shells with `shells_only`. The depth pre-pass must have run, and
+        the `first_pass` after it adds the shells' depth."""
+        ctx = self.ctx
+        scale = 1.0 if codes else 1.0 / 255.0
+        for prog, *_ in (*programs.groups, programs.shell, programs.background):
+            prog["u_output_scale"].value = scale
+        fbo.depth_mask = False
+        fbo.use()
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.depth_func = "=="
+        for i, cam in enumerate(cameras):
+            rect = None if rects is None else rects[i]
+            if rects is not None and rect is None:
+                continue
+            fbo.viewport = (i * w, 0, w, h)
+            fbo.scissor = rect
+            inv_exposure = 1.0 / cam.view.exposure
+            if not shells_only:
+                # Where triangles tie at the stored depth (a box's faces meet at an edge,
+                # back faces kept), the pre-pass kept the first drawn, as the G-buffer
+                # does; with an equality test the last drawn wins, so draw in reverse.
+                for prog, vao, first, count in programs.reversed_groups:
+                    self._geometry_uniforms(prog, cam)
+                    if "u_inv_exposure" in prog:  # CG objects do not read the capture
+                        prog["u_inv_exposure"].value = inv_exposure
+                    vao.render(first=first, vertices=count)
+            # shells are not in the pre-pass: the first pass writes their depth over what
+            # they hide; later passes (glare) find it there and test for equality
+            if first_pass:
+                ctx.depth_func = "<"
+                fbo.depth_mask = True
+                fbo.use()
+            self._draw_shells(*programs.shell, cam, slot_lights)
+            if first_pass:
+                fbo.depth_mask = False
+                fbo.use()
+                ctx.depth_func = "=="
+            if not shells_only:
+                programs.background[0]["u_inv_exposure"].value = inv_exposure
+                programs.background[1].render(vertices=3)
+        fbo.scissor = None
+        fbo.depth_mask = True
+        ctx.depth_func = "<"
+
+    def _glare_forward(
+        self,
+        programs: _ForwardPrograms,
+        cameras: list[_Camera],
+        slot_lights: list[AnyLight],
+        t: dict[str, Any],
+        state: LightingState,
+        w: int,
+        h: int,
+    ) -> None:
+        """Glare around the emitters only: the blur has a finite support, so outside each
+        shell's screen rectangle grown by that support the glare is exactly zero and the
+        8-bit frame already written stays. Inside, the relit codes and the glare layer
+        (shells only) are shaded again into float targets, blurred and composited."""
+        sx, sy = sigma_pixels(state.glare.sigma, cameras[0].view.intrinsics)
+        support, align = self.glare.support((sx, sy), w, h)
+        inner: list[tuple[int, int, int, int] | None] = []
+        outer: list[tuple[int, int, int, int] | None] = []
+        for i, cam in enumerate(cameras):
+            fp = self._shell_rect(cam, slot_lights)
+            inner.append(None if fp is None else _grow(fp, support, i * w, w, h, 1))
+            outer.append(None if fp is None else _grow(fp, 2 * support, i * w, w, h, align))
+        if all(r is None for r in inner):
+            return
+        # the glare layer: zero in the outer rectangles but for the shells' relit codes
+        layer_fbo = t["layer_fbo"]
+        layer_fbo.depth_mask = False  # clear() would clear the shared depth buffer too
+        layer_fbo.use()
+        for r in outer:
+            if r is not None:
+                layer_fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=r)
+        self._shade_forward(
+            programs, cameras, slot_lights, layer_fbo, w, h, outer, codes=True, shells_only=True
+        )
+        self._shade_forward(programs, cameras, slot_lights, t["relit_fbo"], w, h, inner, codes=True)
+        self.ctx.disable(self.ctx.DEPTH_TEST)
+        self.glare.run(
+            t["relit"],
+            t["layer"],
+            w,
+            (sx, sy),
+            state.glare.strength,
+            t["final_fbo"],
+            regions=[(a, b) for a, b in zip(inner, outer, strict=True) if a and b],
+        )
+
+    def _shell_rect(
+        self, cam: _Camera, slot_lights: list[AnyLight]
+    ) -> tuple[int, int, int, int] | None:
+        """Pixel rectangle (x0, y0, x1, y1, exclusive ends, within the eye) that
+        holds every shell pixel of this view, or None when no shell is in view: the
+        projected corners of the proxy cube, which encloses the sphere; the whole eye when
+        a shell reaches behind the camera."""
+        intr = cam.view.intrinsics
+        w, h = intr.width, intr.height
+        box: list[float] | None = None
+        for light in slot_lights:
+            if not isinstance(light, Emitter):
+                continue
+            r = light.shell_radius * 1.01
+            corners = np.array(
+                [[x, y, z] for x in (-r, r) for y in (-r, r) for z in (-r, r)]
+            ) + np.asarray(light.position, dtype=np.float64)
+            c = cam.view.pose.to_camera(corners)
+            if (c[:, 2] <= 1e-9).any():
+                if (c[:, 2] <= 0).all():
                     continue
-                centre = np.asarray(light.position, dtype=np.float64) - origin
-                s["u_sphere"].value = (*centre.astype(np.float32), light.shell_radius)
-                s["u_clip_from_origin"].write(clip_from_origin.T.astype(np.float32).tobytes())
-                s["u_eye"].value = tuple(eye_rel.astype(np.float32))
-                s["u_forward"].value = tuple(r[:, 2].astype(np.float32))
-                s["u_depth"].value = (near, far)
-                s["u_material"].value = float(self.scene.material_index(light.shell_material))
-                s["u_slot"].value = float(slot)
-                self._shell_vao.render()
+                return (0, 0, w, h)
+            u = intr.fx * c[:, 0] / c[:, 2] + intr.cx
+            v = intr.fy * c[:, 1] / c[:, 2] + intr.cy
+            # framebuffer rows are image rows (geometry.gl_projection)
+            x0, x1 = float(u.min()) - 1.0, float(u.max()) + 2.0
+            y0, y1 = float(v.min()) - 1.0, float(v.max()) + 2.0
+            if x1 < 0 or y1 < 0 or x0 > w or y0 > h:
+                continue
+            box = (
+                [x0, y0, x1, y1]
+                if box is None
+                else [min(box[0], x0), min(box[1], y0), max(box[2], x1), max(box[3], y1)]
+            )
+        if box is None:
+            return None
+        x0, y0 = max(0, math.floor(box[0])), max(0, math.floor(box[1]))
+        x1, y1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
+        if x1 <= x0 or y1 <= y0:
+            return None
+        return (x0, y0, x1, y1)
 
     def _depth_range(self, views: Sequence[View]) -> tuple[float, float]:
         """Near and far planes that hold the whole scene for every view."""
@@ -483,68 +830,59 @@ class GlEngine:
         far = far * 1.05 + 1.0
         return max(far * 1e-6, 1e-4), far
 
-    def _bind_relight(
+    def _frame_uniforms(
         self,
-        prog: Any,
         t: dict[str, Any],
         state: LightingState,
         slot_lights: list[AnyLight],
         lit: list[AnyLight],
         origin: NDArray[np.float64],
         shadow_slots: dict[str, Any],
-        cached: set[str] | None = None,
-    ) -> list[int]:
-        units: list[int] = []
+        cached: set[str],
+    ) -> dict[str, Any]:
+        """Bind this frame's textures to their fixed units and return the uniform values
+        every shading program of the frame takes (`_apply` writes those a program has)."""
+        u: dict[str, Any] = {}
 
         def bind(name: str, tex: Any) -> None:
-            if name in prog:
-                unit = len(units)
-                tex.use(unit)
-                prog[name].value = unit
-                units.append(unit)
+            unit = TEXTURE_UNITS[name]
+            tex.use(unit)
+            u[name] = unit
 
         bind("u_captured", t["captured"])
-        for k in range(3):
-            bind(f"u_g{k}", t["g"][k])
-        prog["u_response"].write(self.gpu.response_uniform.tobytes())
+        if not self.settings.forward:
+            for k in range(3):
+                bind(f"u_g{k}", t["g"][k])
+        u["u_response"] = self.gpu.response_uniform.tobytes()
         if self.gpu.lut is not None:
             bind("u_lut", self.gpu.lut)
             bind("u_inverse", self.gpu.inverse)
-        prog["u_tone"].value = tuple(float(x) for x in state.tone)
-        if "u_default_material" in prog:
-            prog["u_default_material"].value = self.scene.material_index(
-                self.scene.default_material
-            )
-        if "u_virtual_e_cg" in prog and len(self._virtual_cg):
-            prog["u_virtual_e_cg"].write(self._virtual_cg.tobytes())
+        u["u_tone"] = tuple(float(x) for x in state.tone)
+        u["u_default_material"] = self.scene.material_index(self.scene.default_material)
+        if len(self._virtual_cg):
+            u["u_virtual_e_cg"] = self._virtual_cg.tobytes()
         if slot_lights:
             # culled emitters keep a slot for their shell with zero intensity
             uniforms = self._light_uniforms(slot_lights, origin, shadow_slots)
             for i, light in enumerate(slot_lights):
                 if light not in lit:
                     uniforms[i * 7 + 1, 3] = 0.0
-                if cached and light.id in cached:
+                if light.id in cached:
                     uniforms[i * 7 + 6, 2] = 1.0
-            if "u_lights" in prog:
-                prog["u_lights"].write(uniforms.tobytes())
+            u["u_lights"] = uniforms.tobytes()
             shell_e = np.zeros((len(slot_lights), 3), dtype=np.float32)
             for i, light in enumerate(slot_lights):
                 if isinstance(light, Emitter):
                     f = self.gpu.materials[self.scene.material_index(light.shell_material)]
                     e = np.asarray(self.scene.cg_real_illuminance, dtype=np.float64)
                     shell_e[i] = f.inverse(f.forward(e[None]))[0]
-            if "u_virtual_e_shell" in prog:
-                prog["u_virtual_e_shell"].write(shell_e.tobytes())
+            u["u_virtual_e_shell"] = shell_e.tobytes()
         if self.gpu.ies is not None:
             bind("u_ies", self.gpu.ies)
-            if "u_ies_size" in prog:
-                prog["u_ies_size"].value = (
-                    float(self.settings.ies_theta),
-                    float(self.settings.ies_psi),
-                )
+            u["u_ies_size"] = (float(self.settings.ies_theta), float(self.settings.ies_psi))
         if shadow_slots:
             bind("u_shadow", self.shadows.texture)
-            prog["u_atlas"].value = self.shadows.atlas_uniform
+            u["u_atlas"] = self.shadows.atlas_uniform
         if cached and self.illum is not None:
             bind("u_cached", self.illum.sum)
         if self.gpu.baked is not None:
@@ -555,9 +893,18 @@ class GlEngine:
                 scale = 1.0 if live is None else live.scale
                 color = (1.0, 1.0, 1.0) if live is None else live.color
                 gains[b] = np.asarray(color) * scale
-            if "u_baked_gain" in prog:
-                prog["u_baked_gain"].write(gains.tobytes())
-        return units
+            u["u_baked_gain"] = gains.tobytes()
+        return u
+
+    @staticmethod
+    def _apply(prog: Any, uniforms: dict[str, Any]) -> None:
+        """Write the uniforms of `uniforms` that `prog` declares (bytes for arrays)."""
+        for name, value in uniforms.items():
+            if name in prog:
+                if isinstance(value, bytes):
+                    prog[name].write(value)
+                else:
+                    prog[name].value = value
 
     # -- life cycle ----------------------------------------------------------------------
 

@@ -62,6 +62,16 @@ class GlarePass:
             self._targets[key] = (tex, self.ctx.framebuffer([tex]))
         return self._targets[key]
 
+    def support(
+        self, sigma_px: tuple[float, float], eye_width: int, height: int
+    ) -> tuple[int, int]:
+        """(s, a): the glare of a pixel reaches no further than s pixels (downsampling,
+        blur taps and upsampling together: beyond, the glare is exactly zero), and the
+        passes work on blocks of a pixels (2^levels)."""
+        k, _, _ = glare_plan(max(sigma_px), eye_width, height, self.settings.glare_max_sigma)
+        taps = max(max(1, math.ceil(4.0 * s / 2**k) + 1) for s in sigma_px)
+        return 2**k * (taps + 2), 2**k
+
     def run(
         self,
         relit: Any,
@@ -70,11 +80,28 @@ class GlarePass:
         sigma_px: tuple[float, float],
         strength: float,
         out_fbo: Any,
+        regions: list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]] | None = None,
     ) -> None:
-        """Blur `layer`, add strength × blur to `relit`, write 8-bit codes into `out_fbo`."""
+        """Blur `layer`, add strength × blur to `relit`, write 8-bit codes into `out_fbo`.
+
+        With `regions` ((inner, outer) rectangles x, y, w, h of the full-resolution frame),
+        only those are worked on: `layer` must be valid in each outer rectangle, `relit`
+        in each inner one, the outer must hold the inner grown by `support()` and be
+        aligned to its block size; only the inner rectangles of `out_fbo` are written."""
         w, h = layer.size
         sigma = max(sigma_px)
         k, _, _ = glare_plan(sigma, eye_width, h, self.settings.glare_max_sigma)
+
+        def draw(vao: Any, fbo: Any, scale: int, inner: bool = False) -> None:
+            if regions is None:
+                vao.render(vertices=3)
+                return
+            for rect_in, rect_out in regions:
+                x, y, rw, rh = rect_in if inner else rect_out
+                fbo.scissor = (x // scale, y // scale, -(-rw // scale), -(-rh // scale))
+                vao.render(vertices=3)
+            fbo.scissor = None
+
         src = layer
         cw, ch, ew = w, h, eye_width
         for level in range(k):
@@ -85,7 +112,7 @@ class GlarePass:
             prog["u_source"].value = 0
             fbo.use()
             fbo.viewport = (0, 0, cw, ch)
-            vao.render(vertices=3)
+            draw(vao, fbo, 2 ** (level + 1))
             src = tex
         scale = 2**k
         for axis, s in ((0, sigma_px[0] / scale), (1, sigma_px[1] / scale)):
@@ -102,7 +129,7 @@ class GlarePass:
             prog["u_eye_width"].value = ew
             fbo.use()
             fbo.viewport = (0, 0, cw, ch)
-            vao.render(vertices=3)
+            draw(vao, fbo, scale)
             src = tex
         prog, vao = self._program("composite")
         relit.use(0)
@@ -115,7 +142,7 @@ class GlarePass:
         prog["u_blur_scale"].value = (cw / w, ch / h) if k else (1.0, 1.0)
         out_fbo.use()
         out_fbo.viewport = (0, 0, w, h)
-        vao.render(vertices=3)
+        draw(vao, out_fbo, 1, inner=True)
 
     def release(self) -> None:
         for tex, fbo in self._targets.values():

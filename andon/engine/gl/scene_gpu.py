@@ -30,6 +30,7 @@ class GpuSettings:
     ies_theta: int = 721
     ies_psi: int = 360
     shadow_resolution: int = 1024
+    shadow_moving_resolution: int = 512  # tiles of a light that moved this frame (0: same)
     shadow_kind: str = "cube"  # "cube" or "paraboloid" for point lights and emitters
     glare_max_sigma: float = 3.0  # px at the blurred level; larger σ blurs a downsampled layer
     half_float: bool = False
@@ -37,6 +38,7 @@ class GpuSettings:
     paraboloid_edge: float = 0.15  # m, tessellation of the geometry for paraboloid maps
     illum_map: bool = True  # serve still lights from the illuminance map (illum_map.py)
     illum_map_resolution: int = 1024
+    forward: bool = True  # shade while rasterising (depth pre-pass) instead of a G-buffer pass
     profile: bool = False  # wait for the GPU after each stage, so stage times are true
 
 
@@ -97,9 +99,32 @@ class SceneGpu:
         self.anchor = 0.5 * (self.bbox[0] + self.bbox[1])
         self.extent = float(np.linalg.norm(self.bbox[1] - self.bbox[0]))
         rows = np.concatenate([_unindexed(g, layer, self.anchor) for g, layer in layers])
+        # triangles grouped by (layer, table material) so the forward path can draw each
+        # group with its own shader variant (table lookups only where a table model is)
+        table_mat = np.array(
+            [
+                any(
+                    isinstance(ch, TableResponse)
+                    for ch in (m.response.r, m.response.g, m.response.b)
+                )
+                for m in scene.materials
+            ]
+        )
+        self._table_materials = table_mat
+        group = rows[::3, 8] * 2 + table_mat[rows[::3, 9].astype(int)]
+        order = np.argsort(group, kind="stable")
+        rows = rows.reshape(-1, 3, rows.shape[1])[order].reshape(-1, rows.shape[1])
+        group = group[order]
+        self.draws: dict[tuple[int, bool], tuple[int, int]] = {}
+        for g in np.unique(group):
+            idx = np.flatnonzero(group == g)
+            self.draws[(int(g // 2), bool(g % 2))] = (3 * int(idx[0]), 3 * len(idx))
         self._objects: list[Any] = []
         self.vbo = self._keep(ctx.buffer(rows.tobytes()))
         self.n_vertices = len(rows)
+        # the triangles in the opposite order (vertex order within each kept)
+        tri = np.arange(len(rows), dtype=np.int32).reshape(-1, 3)[::-1]
+        self.reversed_ibo = self._keep(ctx.buffer(np.ascontiguousarray(tri).tobytes()))
         self.shadow_vbo = self._keep(ctx.buffer(np.ascontiguousarray(rows[:, :3]).tobytes()))
         self._paraboloid_vbo: Any = None
         self.materials = [m.response for m in scene.materials]
@@ -116,7 +141,12 @@ class SceneGpu:
             # f⁻¹ at the 256 integer codes a captured pixel can hold: exact, no interpolation
             codes = np.arange(256, dtype=np.float64)
             inverse = np.stack(
-                [ch.inverse(codes) for r in self.materials for ch in (r.r, r.g, r.b)]
+                [
+                    ch.inverse(codes)
+                    for r in self.materials
+                    for ch in (r.r, r.g, r.b)
+                    if isinstance(ch, TableResponse)
+                ]
             ).astype(np.float32)
             self.inverse = self._keep(
                 ctx.texture((256, inverse.shape[0]), 1, inverse.tobytes(), dtype="f4")
@@ -145,17 +175,16 @@ class SceneGpu:
         return obj
 
     def _responses(self) -> tuple[NDArray[np.float32], list[NDArray[np.float32]]]:
-        """The uniform rows of every material channel (response.glsl) and, when any model
-        is a table, the forward tables of every channel (all channels then use tables)."""
+        """The uniform rows of every material channel (response.glsl) and the forward
+        tables of the table channels, in the order of their `row`."""
         out = np.zeros((len(self.materials) * 6, 4), dtype=np.float32)
         channels = [ch for resp in self.materials for ch in (resp.r, resp.g, resp.b)]
-        tables = any(isinstance(ch, TableResponse) for ch in channels)
         rows: list[NDArray[np.float32]] = []
         for i, ch in enumerate(channels):
-            if tables:
+            if isinstance(ch, TableResponse):
                 lut = ch.to_lut(self.settings.lut_size)
                 out[2 * i] = (2.0, 0.0, 0.0, lut.warp)
-                out[2 * i + 1] = (lut.e_max, lut.black_level, lut.max_code, float(i))
+                out[2 * i + 1] = (lut.e_max, lut.black_level, lut.max_code, float(len(rows)))
                 rows.append(lut.forward)
             elif isinstance(ch, LinearResponse):
                 out[2 * i] = (0.0, ch.gain, ch.offset, 1.0)
@@ -169,6 +198,15 @@ class SceneGpu:
     @property
     def has_table(self) -> bool:
         return self.lut is not None
+
+    def is_table_material(self, index: int) -> bool:
+        """Whether material `index` has a table model in any channel."""
+        return bool(self._table_materials[index])
+
+    @property
+    def table_rows(self) -> int:
+        """Rows of the lookup tables: one per table channel (0 without table models)."""
+        return 0 if self.lut is None else int(self.lut.size[1])
 
     def paraboloid_vbo(self) -> Any:
         """Positions tessellated finely enough for paraboloid projection (made on first use)."""

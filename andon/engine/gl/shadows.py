@@ -5,7 +5,9 @@ six tiles of a cube map (one per face, 90° each) or two dual-paraboloid tiles. 
 stores the distance from the light to the nearest occluder over the tile's far distance, so
 every kind is compared the same way, with hardware 2×2 filtering (one `sampler2DShadow`
 fetch). Tiles are rendered relative to the scene anchor and re-rendered only when their
-light's position, aim or cone changed: a still light costs nothing per frame.
+light's position, aim or cone changed: a still light costs nothing per frame. A light that
+changed is rendered at `shadow_moving_resolution` (cheaper, softer edges while it moves);
+the first frame it is unchanged its tiles are rendered again at full resolution.
 """
 
 from __future__ import annotations
@@ -47,6 +49,7 @@ class ShadowSlot:
     kind: int
     far: float
     tan_half: float
+    resolution: int  # texels a side of each of its tiles (≤ the atlas's tile size)
 
 
 def _perspective(tan_half: float, near: float, far: float) -> NDArray[np.float64]:
@@ -79,9 +82,9 @@ class ShadowAtlas:
         self.fbo: Any = None
         self.cols = 0
         self.rows = 0
-        # what each tile holds now: (light key, face) — a light is cached when its tiles
-        # still hold its key, whatever other lights were drawn since
-        self._content: list[tuple[Any, int] | None] = []
+        # what each tile holds now: (light key, face, resolution) — a light is cached when
+        # its tiles still hold its key, whatever other lights were drawn since
+        self._content: list[tuple[Any, int, int] | None] = []
         self._programs: dict[bool, tuple[Any, Any]] = {}
         self.renders = 0  # tiles rendered since creation (tests and the bench read it)
 
@@ -133,15 +136,21 @@ class ShadowAtlas:
         self._ensure(need)
         slots: dict[str, ShadowSlot] = {}
         tile = 0
+        full = self.res
+        moving = min(self.settings.shadow_moving_resolution or full, full)
         for light in lights:
             key = self._key(light)
             n = self._tiles(light)
             held = self._content[tile : tile + n]
-            if held == [(key, k) for k in range(n)]:
-                slots[light.id] = self._slot(light, tile)
+            if held == [(key, k, full) for k in range(n)]:
+                slots[light.id] = self._slot(light, tile, full)
+            elif held == [(key, k, moving) for k in range(n)]:
+                # still since last frame: now worth the full resolution
+                slots[light.id] = self._render(light, tile, full)
+                self._content[tile : tile + n] = [(key, k, full) for k in range(n)]
             else:
-                slots[light.id] = self._render(light, tile)
-                self._content[tile : tile + n] = [(key, k) for k in range(n)]
+                slots[light.id] = self._render(light, tile, moving)
+                self._content[tile : tile + n] = [(key, k, moving) for k in range(n)]
             tile += n
         return slots
 
@@ -157,13 +166,13 @@ class ShadowAtlas:
             cone,
         )
 
-    def _slot(self, light: AnyLight, first_tile: int) -> ShadowSlot:
+    def _slot(self, light: AnyLight, first_tile: int, resolution: int) -> ShadowSlot:
         far = self._far(np.asarray(light.position, dtype=np.float64))
         if isinstance(light, SpotLight):
             tan_half = math.tan(math.radians(min(light.outer_angle + SPOT_MARGIN_DEG, 89.0)))
-            return ShadowSlot(first_tile, SHADOW_SPOT, far, tan_half)
+            return ShadowSlot(first_tile, SHADOW_SPOT, far, tan_half, resolution)
         kind = SHADOW_CUBE if self.settings.shadow_kind == "cube" else SHADOW_PARABOLOID
-        return ShadowSlot(first_tile, kind, far, 1.0)
+        return ShadowSlot(first_tile, kind, far, 1.0, resolution)
 
     def _far(self, lp: NDArray[np.float64]) -> float:
         lo, hi = self.gpu.bbox
@@ -172,7 +181,7 @@ class ShadowAtlas:
         )
         return float(np.linalg.norm(corners - lp, axis=1).max()) * 1.01 + 1e-6
 
-    def _render(self, light: AnyLight, first_tile: int) -> ShadowSlot:
+    def _render(self, light: AnyLight, first_tile: int, resolution: int) -> ShadowSlot:
         anchor = self.gpu.anchor
         lp = np.asarray(light.position, dtype=np.float64)
         far = self._far(lp)
@@ -182,7 +191,7 @@ class ShadowAtlas:
         self.fbo.use()
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.disable(self.ctx.CULL_FACE)
-        slot = self._slot(light, first_tile)
+        slot = self._slot(light, first_tile, resolution)
         views: list[tuple[NDArray[np.float64], NDArray[np.float64] | None]]
         if slot.kind == SHADOW_SPOT:
             views = [(basis.T, _perspective(slot.tan_half, near, far))]
@@ -202,7 +211,7 @@ class ShadowAtlas:
             prog["u_axis"].value = (0.0, 0.0, 1.0)
         for k, (rows, proj) in enumerate(views):
             t = first_tile + k
-            vp = ((t % self.cols) * self.res, (t // self.cols) * self.res, self.res, self.res)
+            vp = ((t % self.cols) * self.res, (t // self.cols) * self.res, resolution, resolution)
             self.fbo.viewport = vp
             self.fbo.clear(depth=1.0, viewport=vp)
             if proj is None:

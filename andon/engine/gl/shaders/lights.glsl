@@ -4,12 +4,29 @@
 //   0 (position, radius)        1 (color, intensity cd | IES scale)
 //   2 (axis, kind)              3 (basis x, cos inner)      4 (basis y, cos outer)
 //   5 (IES layer | -1, transparency, first shadow tile | -1, shadow kind)
-//   6 (shadow far, spot tan(half fov), 1 if the illuminance map holds it, -)
+//   6 (shadow far, spot tan(half fov), 1 if the illuminance map holds it, shadow tile texels)
 // kind: 0 point, 1 spot, 2 emitter. shadow kind: 1 spot tile, 2 cube (6 tiles),
 // 3 dual paraboloid (2 tiles).
 
 #if N_LIGHTS > 0
 uniform vec4 u_lights[N_LIGHTS * 7];
+
+// Each slot's light kind, shadow kind (0 none) and IES use (0, 1), fixed when the program
+// is built (SLOT_KINDS, SLOT_SHADOWS, SLOT_IES: comma lists): with the loops unrolled the
+// branches on them fold away, which matters on a software rasteriser that runs both sides
+// of every branch. Without them the values are read from u_lights per pixel.
+#if defined SLOT_KINDS
+const int SLOT_KIND[N_LIGHTS] = int[N_LIGHTS](SLOT_KINDS);
+const int SLOT_SHADOW[N_LIGHTS] = int[N_LIGHTS](SLOT_SHADOWS);
+const int SLOT_IES_USE[N_LIGHTS] = int[N_LIGHTS](SLOT_IES);
+#define KIND_OF(i) SLOT_KIND[i]
+#define SHADOW_OF(i) SLOT_SHADOW[i]
+#define IES_OF(i) SLOT_IES_USE[i]
+#else
+#define KIND_OF(i) int(u_lights[(i) * 7 + 2].w)
+#define SHADOW_OF(i) (u_lights[(i) * 7 + 5].z >= 0.0 ? int(u_lights[(i) * 7 + 5].w) : 0)
+#define IES_OF(i) (u_lights[(i) * 7 + 5].x >= 0.0 ? 1 : 0)
+#endif
 #if defined HAS_IES
 uniform sampler2DArray u_ies;     // (n_theta, n_psi) per layer, θ ∈ [0, π], ψ ∈ [0, 2π)
 uniform vec2 u_ies_size;
@@ -18,12 +35,13 @@ uniform vec2 u_ies_size;
 uniform sampler2DShadow u_shadow; // the atlas of square tiles
 uniform vec4 u_atlas;             // (columns, tile size, atlas width, atlas height)
 
-vec2 tile_uv(float tile, vec2 st) {
-    float cols = u_atlas.x, res = u_atlas.y;
+// a light's tiles may use only `res` × `res` texels of their cells (while it moves)
+vec2 tile_uv(float tile, vec2 st, float res) {
+    float cols = u_atlas.x;
     vec2 cell = vec2(mod(tile, cols), floor(tile / cols));
     // keep the 2×2 filter footprint inside the tile
     vec2 texel = clamp((st * 0.5 + 0.5) * res, vec2(0.5), vec2(res - 0.5));
-    return (cell * res + texel) / u_atlas.zw;
+    return (cell * u_atlas.y + texel) / u_atlas.zw;
 }
 
 // cube faces: forward, right, up (must match andon/engine/gl/shadows.py CUBE_FACES)
@@ -39,20 +57,21 @@ float visibility(int i, vec3 p, vec3 n, vec3 lp) {
     vec4 z = u_lights[i * 7 + 6];
     float dist = length(p - lp);
     // the size of one shadow texel at this distance sets the normal offset and bias
-    float texel = dist * (s.w == 1.0 ? 2.0 * z.y : (s.w == 2.0 ? 2.0 : 4.0)) / u_atlas.y;
+    float texel = dist * (SHADOW_OF(i) == 1 ? 2.0 * z.y : (SHADOW_OF(i) == 2 ? 2.0 : 4.0)) / z.w;
     vec3 q = p + n * (1.5 * texel);
     vec3 d = q - lp;
     float len = length(d);
     vec3 dir = d / max(len, 1e-30);
     float ref = (len - 0.5 * texel) / z.x;
     float tile = s.z;
+    int kind = SHADOW_OF(i);
     vec2 st;
-    if (s.w == 1.0) {
+    if (kind == 1) {
         vec3 ax = u_lights[i * 7 + 2].xyz;
         float fz = max(dot(dir, ax), 1e-6);
         st = vec2(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz)) / (fz * z.y);
         if (any(greaterThan(abs(st), vec2(1.0)))) return 0.0;  // outside the spot's map
-    } else if (s.w == 2.0) {
+    } else if (kind == 2) {
         vec3 a = abs(dir);
         int f = a.x >= a.y && a.x >= a.z ? (dir.x >= 0.0 ? 0 : 1)
               : (a.y >= a.z ? (dir.y >= 0.0 ? 2 : 3) : (dir.z >= 0.0 ? 4 : 5));
@@ -67,7 +86,7 @@ float visibility(int i, vec3 p, vec3 n, vec3 lp) {
         if (fz < 0.0) { tile += 1.0; fz = -fz; by = -by; }
         st = vec2(dot(dir, bx), dot(dir, by)) / (1.0 + fz);
     }
-    return texture(u_shadow, vec3(tile_uv(tile, st), clamp(ref, 0.0, 1.0)));
+    return texture(u_shadow, vec3(tile_uv(tile, st, z.w), clamp(ref, 0.0, 1.0)));
 }
 #endif
 
@@ -77,7 +96,7 @@ float light_intensity(int i, vec3 dir) {
     float intensity = c.w;
 #if defined HAS_IES
     float layer = u_lights[i * 7 + 5].x;
-    if (layer >= 0.0) {
+    if (IES_OF(i) == 1) {
         vec3 local = vec3(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz),
                           dot(dir, a.xyz));
         float theta = acos(clamp(local.z, -1.0, 1.0));
@@ -87,7 +106,7 @@ float light_intensity(int i, vec3 dir) {
         intensity *= texture(u_ies, vec3(uv, layer)).r;
     }
 #endif
-    if (a.w == 1.0) {  // spot cone: smoothstep in cos α between the outer and inner cones
+    if (KIND_OF(i) == 1) {  // spot cone: smoothstep in cos α between the outer and inner cones
         float cos_in = u_lights[i * 7 + 3].w, cos_out = u_lights[i * 7 + 4].w;
         float ca = dot(dir, a.xyz);
         if (cos_in - cos_out > 1e-12) {
@@ -120,9 +139,9 @@ vec3 lights_illuminance(vec3 p, vec3 n, int own, int count) {
         if (e <= 0.0) continue;
         vec4 s = u_lights[i * 7 + 5];
         if (!inside) {
-            if (u_lights[i * 7 + 2].w == 2.0) e *= s.y;
+            if (KIND_OF(i) == 2) e *= s.y;
 #if defined HAS_SHADOWS
-            if (s.z >= 0.0 && d > pr.w) e *= visibility(i, p, n, pr.xyz);
+            if (SHADOW_OF(i) > 0 && d > pr.w) e *= visibility(i, p, n, pr.xyz);
 #endif
         }
         sum += e * u_lights[i * 7 + 1].rgb;

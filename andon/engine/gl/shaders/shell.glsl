@@ -1,6 +1,7 @@
 // Emitter shells: an exact sphere per emitter, ray-cast in the fragment shader over a
 // proxy cube, so its silhouette, normal and depth match the float64 reference's analytic
-// sphere. Writes the same G-buffer as gbuffer.glsl with layer 3.
+// sphere. Writes the same G-buffer as gbuffer.glsl with layer 3; FORWARD shades it instead
+// (shade.glsl, codes × u_output_scale).
 
 #if defined VERTEX_SHADER
 in vec3 in_corner;            // unit cube corner in [-1, 1]^3
@@ -25,9 +26,15 @@ uniform vec2 u_depth;         // (near, far) of the projection
 uniform float u_material;
 uniform float u_slot;         // the emitter's light slot
 
+#if defined FORWARD
+#include "shade.glsl"
+uniform float u_output_scale;
+out vec4 o_color;
+#else
 layout(location = 0) out vec4 g_position;
 layout(location = 1) out vec4 g_normal;
 layout(location = 2) out vec4 g_extra;
+#endif
 
 void main() {
     vec3 d = normalize(v_position - u_eye);
@@ -43,8 +50,14 @@ void main() {
     float n = u_depth.x, f = u_depth.y;
     float ndc = (f + n) / (f - n) - 2.0 * f * n / ((f - n) * z);
     gl_FragDepth = clamp(0.5 * ndc + 0.5, 0.0, 1.0);
+#if defined FORWARD
+    vec3 relit = shade(material_curves(int(u_material + 0.5)), 3, vec3(0.0), 1.0, p,
+                       normalize(p - u_sphere.xyz), vec2(0.0), int(u_slot + 0.5));
+    o_color = vec4(relit * u_output_scale, 1.0);
+#else
     g_position = vec4(p, 3.0);
     g_normal = vec4(normalize(p - u_sphere.xyz), u_material);
     g_extra = vec4(0.0, 0.0, u_slot, 0.0);
+#endif
 }
 #endif
