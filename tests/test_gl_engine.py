@@ -96,6 +96,10 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
         build_program(gl.ctx, "relight.glsl", dict(defines, **slots)).release()
         for layer in (1, 2):
             build_program(gl.ctx, "forward.glsl", dict(defines, LAYER=layer, **slots)).release()
+        if defines.get("HAS_TABLE"):
+            build_program(
+                gl.ctx, "forward.glsl", dict(defines, LAYER=1, ONLY_TABLES=True)
+            ).release()
         build_program(gl.ctx, "shell.glsl", dict(defines, FORWARD=True, **slots)).release()
         build_program(gl.ctx, "background.glsl", defines).release()
     build_program(

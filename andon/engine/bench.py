@@ -45,10 +45,18 @@ FULL_ROWS = (
     Row("default (lights still)", {}),
     Row("default, every light moving", {}, moving=True),
     Row("dE per pixel (no illuminance map), still", {"illum_map": False}),
+    Row("deferred G-buffer pass instead of forward, still", {"forward": False}),
+    Row("deferred G-buffer pass instead of forward, moving", {"forward": False}, moving=True),
     Row("illuminance map 512", {"illum_map_resolution": 512}),
     Row("illuminance map 2048", {"illum_map_resolution": 2048}),
-    Row("shadows 512, moving", {"shadow_resolution": 512}, moving=True),
-    Row("shadows 2048, moving", {"shadow_resolution": 2048}, moving=True),
+    Row("shadows 512", {"shadow_resolution": 512}),
+    Row("shadows 2048", {"shadow_resolution": 2048}),
+    Row(
+        "moving lights' shadows at full resolution, moving",
+        {"shadow_moving_resolution": 0},
+        moving=True,
+    ),
+    Row("moving lights' shadows at 256, moving", {"shadow_moving_resolution": 256}, moving=True),
     Row("shadows dual-paraboloid, moving", {"shadow_kind": "paraboloid"}, moving=True),
     Row("LUT 256", {"lut_size": 256}),
     Row("LUT 4096", {"lut_size": 4096}),
@@ -58,7 +66,7 @@ FULL_ROWS = (
     Row("no light culling, moving", {"cull": False}, moving=True),
 )
 LARGE_ROWS = (FULL_ROWS[0], FULL_ROWS[1], FULL_ROWS[2])
-QUICK_ROWS = (FULL_ROWS[0], FULL_ROWS[1], FULL_ROWS[2], FULL_ROWS[10])
+QUICK_ROWS = (FULL_ROWS[0], FULL_ROWS[1], FULL_ROWS[2], FULL_ROWS[3], FULL_ROWS[14])
 
 
 def moving_state(base: LightingState, k: int) -> LightingState:

@@ -25,18 +25,25 @@ from numpy.typing import NDArray
 from andon.engine.bundle import SceneBundle
 from andon.engine.culling import negligible
 from andon.engine.errors import InputError
-from andon.engine.geometry import gl_projection, photometric_frame
+from andon.engine.geometry import photometric_frame
+from andon.engine.gl.cameras import (
+    AnyLight,
+    Camera,
+    draw_shells,
+    frame_cameras,
+    geometry_uniforms,
+)
 from andon.engine.gl.context import GlContext
+from andon.engine.gl.forward import ForwardPath
 from andon.engine.gl.glare_pass import GlarePass
 from andon.engine.gl.illum_map import ILLUM_MAP_STILL_FRAMES, IlluminanceMap
 from andon.engine.gl.scene_gpu import GpuSettings, SceneGpu
 from andon.engine.gl.shaders import build_program
 from andon.engine.gl.shadows import ShadowAtlas
 from andon.engine.glare import sigma_pixels
-from andon.engine.lighting import Emitter, LightingState, PointLight, SpotLight
+from andon.engine.lighting import Emitter, LightingState, SpotLight
 from andon.engine.reference import View
 
-AnyLight = PointLight | SpotLight | Emitter
 KIND_CODE = {"point": 0.0, "spot": 1.0, "emitter": 2.0}
 # one texture unit per sampler name, the same in every program, so a frame binds each
 # texture once and every pass of the frame finds it
@@ -54,22 +61,9 @@ TEXTURE_UNITS = {
 }
 
 
-@dataclass(frozen=True)
-class _Camera:
-    """One view's matrices for a frame (positions relative to the frame origin)."""
-
-    view: View
-    origin: NDArray[np.float64]
-    clip_from_origin: NDArray[np.float64]
-    clip_from_anchor: NDArray[np.float64]
-    anchor_rel: NDArray[np.float64]
-    eye_rel: NDArray[np.float64]
-    forward: NDArray[np.float64]
-    near: float
-    far: float
-
-
-def _slot_defines(lights: Sequence[AnyLight], shadow_slots: dict[str, Any]) -> dict[str, str]:
+def _slot_defines(
+    lights: Sequence[AnyLight], shadow_slots: dict[str, Any], bundle: SceneBundle
+) -> dict[str, str]:
     """Each slot's light kind, shadow kind and IES use as shader defines (lights.glsl)."""
     if not lights:
         return {}
@@ -78,37 +72,17 @@ def _slot_defines(lights: Sequence[AnyLight], shadow_slots: dict[str, Any]) -> d
         slot = shadow_slots.get(light.id)
         kinds.append(str(int(KIND_CODE[light.kind])))
         shadows.append("0" if slot is None else str(int(slot.kind)))
-        ies.append("1" if light.ies is not None else "0")
+        if light.ies is None:
+            ies.append("0")
+        else:
+            phot = bundle.photometry(light.ies)
+            axial = phot.photometric_type == 1 and phot.symmetry == "axial"
+            ies.append("2" if axial else "1")
     return {
         "SLOT_KINDS": ", ".join(kinds),
         "SLOT_SHADOWS": ", ".join(shadows),
         "SLOT_IES": ", ".join(ies),
     }
-
-
-def _grow(
-    rect: tuple[int, int, int, int], by: int, x_offset: int, w: int, h: int, align: int
-) -> tuple[int, int, int, int]:
-    """`rect` (x0, y0, x1, y1 within one eye) grown by `by` pixels, clamped to the eye,
-    aligned outwards to multiples of `align`, as (x, y, width, height) in the side-by-side
-    frame whose eye starts at `x_offset`."""
-    x0 = max(0, (rect[0] - by) // align * align)
-    y0 = max(0, (rect[1] - by) // align * align)
-    x1 = min(w, -(-(rect[2] + by) // align) * align)
-    y1 = min(h, -(-(rect[3] + by) // align) * align)
-    return (x_offset + x0, y0, x1 - x0, y1 - y0)
-
-
-@dataclass(frozen=True)
-class _ForwardPrograms:
-    """(program, vertex array, first vertex, count) per triangle group; (program, vertex
-    array) of the shells and of the background."""
-
-    groups: list[tuple[Any, Any, int, int]]
-    # the same in the opposite order, triangles too (the shading pass: see _shade_forward)
-    reversed_groups: list[tuple[Any, Any, int, int]]
-    shell: tuple[Any, Any]
-    background: tuple[Any, Any]
 
 
 @dataclass
@@ -165,6 +139,13 @@ class GlEngine:
         self.gpu = SceneGpu(self.ctx, bundle, self.settings)
         self.shadows = ShadowAtlas(self.ctx, self.gpu, self.settings)
         self.glare = GlarePass(self.ctx, self.settings)
+        self.forward = ForwardPath(
+            self.ctx,
+            self.gpu,
+            self.scene.material_index,
+            self.scene.material_index(self.scene.default_material),
+            self.glare,
+        )
         self._gbuffer_prog = build_program(self.ctx, "gbuffer.glsl")
         self._gbuffer_vao = self.ctx.vertex_array(
             self._gbuffer_prog,
@@ -175,10 +156,9 @@ class GlEngine:
             self._shell_prog, [(self.gpu.cube, "3f", "in_corner")]
         )
         self._relight: dict[tuple[Any, ...], tuple[Any, Any]] = {}
-        self._reversed: dict[tuple[Any, ...], Any] = {}  # forward.glsl over reversed triangles
         self._relight_named: dict[str, tuple[Any, Any]] = {}
         self._last_target: dict[str, Any] | None = None
-        self._last_frame: tuple[list[_Camera], list[AnyLight], int, int] | None = None
+        self._last_frame: tuple[list[Camera], list[AnyLight], int, int] | None = None
         self._targets: dict[tuple[int, int, bool], dict[str, Any]] = {}
         self._virtual_cg = self._virtual_cg_illuminance()
         self.illum: IlluminanceMap | None = None
@@ -229,31 +209,12 @@ class GlEngine:
             self._targets[key] = t
         return self._targets[key]
 
-    def _relight_program(
-        self, defines: dict[str, Any], name: str = "relight.glsl"
-    ) -> tuple[Any, Any]:
-        """A program of `name` with `defines` and its vertex array (cached per variant)."""
-        key = (name, *sorted(defines.items()))
+    def _relight_program(self, defines: dict[str, Any]) -> tuple[Any, Any]:
+        """The deferred relighting program with `defines` (cached per variant)."""
+        key = tuple(sorted(defines.items()))
         if key not in self._relight:
-            prog = build_program(self.ctx, name, defines)
-            layout: list[tuple[Any, ...]]
-            if name == "forward.glsl":
-                layout = [
-                    (self.gpu.vbo, "3f 3f 2f 3f", "in_position", "in_normal", "in_uv", "in_ids")
-                ]
-            elif name == "shell.glsl":
-                layout = [(self.gpu.cube, "3f", "in_corner")]
-            elif name == "depth.glsl":
-                layout = [(self.gpu.vbo, "3f 32x", "in_position")]
-            else:
-                layout = []
-            # a variant may not read every attribute (CG objects have no lightmap uv)
-            vao = self.ctx.vertex_array(prog, layout, skip_errors=True)
-            self._relight[key] = (prog, vao)
-            if name == "forward.glsl":
-                self._reversed[key] = self.ctx.vertex_array(
-                    prog, layout, self.gpu.reversed_ibo, 4, skip_errors=True
-                )
+            prog = build_program(self.ctx, "relight.glsl", defines)
+            self._relight[key] = (prog, self.ctx.vertex_array(prog, []))
         return self._relight[key]
 
     # -- per frame -----------------------------------------------------------------------
@@ -342,7 +303,7 @@ class GlEngine:
                 "N_LIGHTS": 1,
                 "HAS_IES": light.ies is not None,
                 "HAS_SHADOWS": bool(slots),
-                **_slot_defines([light], slots),
+                **_slot_defines([light], slots, self.bundle),
             }
             if prog is None:
                 return defines
@@ -492,26 +453,29 @@ class GlEngine:
             "HAS_IES": any(x.ies for x in lights),
             "HAS_SHADOWS": bool(shadow_slots),
             "GLARE": glare,
-            **_slot_defines(slot_lights, shadow_slots),
+            **_slot_defines(slot_lights, shadow_slots, self.bundle),
         }
         stats.variant = defines
-        cameras = self._cameras(views, origin)
+        cameras = frame_cameras(views, origin, self.gpu.anchor, self.gpu.bbox)
         self._last_frame = (cameras, slot_lights, w, h)
         if self.settings.forward:
-            programs = self._forward_programs(defines)
-            self._depth_prepass(cameras, t, w, h)
+            programs = self.forward.programs(defines)
+            self.forward.depth_prepass(cameras, t["final_fbo"], w, h)
             t3 = self._sync()
             uniforms = self._frame_uniforms(
                 t, state, slot_lights, lights, origin, shadow_slots, cached
             )
-            for prog, *_ in (*programs.groups, programs.shell, programs.background):
+            for prog in programs.all():
                 self._apply(prog, uniforms)
-            self._shade_forward(
+            self.forward.shade(
                 programs, cameras, slot_lights, t["final_fbo"], w, h, first_pass=True
             )
             t4 = self._sync()
             if glare:
-                self._glare_forward(programs, cameras, slot_lights, t, state, w, h)
+                sigma = sigma_pixels(state.glare.sigma, views[0].intrinsics)
+                self.forward.glare(
+                    programs, cameras, slot_lights, t, sigma, state.glare.strength, w, h
+                )
         else:
             self._render_gbuffer(cameras, slot_lights, t, w, h)
             t3 = self._sync()
@@ -548,64 +512,9 @@ class GlEngine:
         self.stats = stats
         return out
 
-    def _cameras(self, views: Sequence[View], origin: NDArray[np.float64]) -> list[_Camera]:
-        """Each view's matrices, positions relative to the frame origin."""
-        anchor_rel = self.gpu.anchor - origin
-        near, far = self._depth_range(views)
-        translate = np.eye(4)
-        translate[:3, 3] = anchor_rel
-        out = []
-        for v in views:
-            eye_rel = np.asarray(v.pose.position, dtype=np.float64) - origin
-            r = v.pose.rotation
-            view = np.eye(4)
-            view[:3, :3] = r.T
-            view[:3, 3] = -r.T @ eye_rel
-            clip_from_origin = gl_projection(v.intrinsics, near, far) @ view
-            out.append(
-                _Camera(
-                    view=v,
-                    origin=origin,
-                    clip_from_origin=clip_from_origin,
-                    clip_from_anchor=clip_from_origin @ translate,
-                    anchor_rel=anchor_rel,
-                    eye_rel=eye_rel,
-                    forward=r[:, 2],
-                    near=near,
-                    far=far,
-                )
-            )
-        return out
-
-    def _geometry_uniforms(self, prog: Any, cam: _Camera) -> None:
-        prog["u_clip_from_anchor"].write(cam.clip_from_anchor.T.astype(np.float32).tobytes())
-        if "u_anchor_to_origin" in prog:
-            prog["u_anchor_to_origin"].value = tuple(cam.anchor_rel.astype(np.float32))
-
-    def _draw_shells(
-        self,
-        prog: Any,
-        vao: Any,
-        cam: _Camera,
-        slot_lights: list[AnyLight],
-    ) -> None:
-        for slot, light in enumerate(slot_lights):
-            if not isinstance(light, Emitter):
-                continue
-            centre = np.asarray(light.position, dtype=np.float64) - cam.origin
-            prog["u_sphere"].value = (*centre.astype(np.float32), light.shell_radius)
-            prog["u_clip_from_origin"].write(cam.clip_from_origin.T.astype(np.float32).tobytes())
-            prog["u_eye"].value = tuple(cam.eye_rel.astype(np.float32))
-            prog["u_forward"].value = tuple(cam.forward.astype(np.float32))
-            prog["u_depth"].value = (cam.near, cam.far)
-            if "u_material" in prog:  # not in the depth-only variant
-                prog["u_material"].value = float(self.scene.material_index(light.shell_material))
-                prog["u_slot"].value = float(slot)
-            vao.render()
-
     def _render_gbuffer(
         self,
-        cameras: list[_Camera],
+        cameras: list[Camera],
         slot_lights: list[AnyLight],
         t: dict[str, Any],
         w: int,
@@ -620,215 +529,11 @@ class GlEngine:
         ctx.disable(ctx.CULL_FACE)
         for i, cam in enumerate(cameras):
             fbo.viewport = (i * w, 0, w, h)
-            self._geometry_uniforms(self._gbuffer_prog, cam)
+            geometry_uniforms(self._gbuffer_prog, cam)
             self._gbuffer_vao.render()
-            self._draw_shells(self._shell_prog, self._shell_vao, cam, slot_lights)
-
-    # -- the forward path ------------------------------------------------------------------
-
-    def _forward_programs(self, defines: dict[str, Any]) -> _ForwardPrograms:
-        """The forward path's programs for this frame's variant: one per triangle group
-        (layer, table materials or not) with its vertex range, the shells', the background's."""
-        base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
-        groups = []
-        reversed_groups = []
-        n = self.gpu.n_vertices
-        for (layer, table), (first, count) in self.gpu.draws.items():
-            d = dict(base, LAYER=layer, HAS_TABLE=table)
-            prog, vao = self._relight_program(d, "forward.glsl")
-            groups.append((prog, vao, first, count))
-            rev = self._reversed[("forward.glsl", *sorted(d.items()))]
-            reversed_groups.append((prog, rev, n - first - count, count))
-        reversed_groups.reverse()
-        shell = self._relight_program(dict(base, FORWARD=True), "shell.glsl")
-        default = self.scene.material_index(self.scene.default_material)
-        background = self._relight_program(
-            {
-                "N_MAT": base["N_MAT"],
-                "HAS_TABLE": self.gpu.is_table_material(default),
-                "N_TABLE_ROWS": base["N_TABLE_ROWS"],
-                "LUT_SIZE": base["LUT_SIZE"],
-            },
-            "background.glsl",
-        )
-        return _ForwardPrograms(groups, reversed_groups, shell, background)
-
-    def _depth_prepass(self, cameras: list[_Camera], t: dict[str, Any], w: int, h: int) -> None:
-        """Depth of the nearest surface or CG object per pixel, nothing else (shells write
-        their own depth in the first shading pass: they are small)."""
-        ctx = self.ctx
-        fbo = t["final_fbo"]
-        fbo.color_mask = (False, False, False, False)
-        fbo.depth_mask = True
-        fbo.use()
-        fbo.viewport = (0, 0, len(cameras) * w, h)
-        fbo.clear(depth=1.0)
-        ctx.enable(ctx.DEPTH_TEST)
-        ctx.depth_func = "<"
-        ctx.disable(ctx.CULL_FACE)
-        prog, vao = self._relight_program({}, "depth.glsl")
-        for i, cam in enumerate(cameras):
-            fbo.viewport = (i * w, 0, w, h)
-            self._geometry_uniforms(prog, cam)
-            vao.render()
-        fbo.color_mask = (True, True, True, True)
-
-    def _shade_forward(
-        self,
-        programs: _ForwardPrograms,
-        cameras: list[_Camera],
-        slot_lights: list[AnyLight],
-        fbo: Any,
-        w: int,
-        h: int,
-        rects: list[tuple[int, int, int, int] | None] | None = None,
-        codes: bool = False,
-        shells_only: bool = False,
-        first_pass: bool = False,
-    ) -> None:
-        """Shade every visible pixel into `fbo` (8-bit, or unclipped codes with `codes`),
-        only inside each view's `rects` entry (x, y, w, h in the side-by-side frame) when
-        given, only the shells with `shells_only`. The depth pre-pass must have run, and
-        the `first_pass` after it adds the shells' depth."""
-        ctx = self.ctx
-        scale = 1.0 if codes else 1.0 / 255.0
-        for prog, *_ in (*programs.groups, programs.shell, programs.background):
-            prog["u_output_scale"].value = scale
-        fbo.depth_mask = False
-        fbo.use()
-        ctx.enable(ctx.DEPTH_TEST)
-        ctx.depth_func = "=="
-        for i, cam in enumerate(cameras):
-            rect = None if rects is None else rects[i]
-            if rects is not None and rect is None:
-                continue
-            fbo.viewport = (i * w, 0, w, h)
-            fbo.scissor = rect
-            inv_exposure = 1.0 / cam.view.exposure
-            if not shells_only:
-                # Where triangles tie at the stored depth (a box's faces meet at an edge,
-                # back faces kept), the pre-pass kept the first drawn, as the G-buffer
-                # does; with an equality test the last drawn wins, so draw in reverse.
-                for prog, vao, first, count in programs.reversed_groups:
-                    self._geometry_uniforms(prog, cam)
-                    if "u_inv_exposure" in prog:  # CG objects do not read the capture
-                        prog["u_inv_exposure"].value = inv_exposure
-                    vao.render(first=first, vertices=count)
-            # shells are not in the pre-pass: the first pass writes their depth over what
-            # they hide; later passes (glare) find it there and test for equality
-            if first_pass:
-                ctx.depth_func = "<"
-                fbo.depth_mask = True
-                fbo.use()
-            self._draw_shells(*programs.shell, cam, slot_lights)
-            if first_pass:
-                fbo.depth_mask = False
-                fbo.use()
-                ctx.depth_func = "=="
-            if not shells_only:
-                programs.background[0]["u_inv_exposure"].value = inv_exposure
-                programs.background[1].render(vertices=3)
-        fbo.scissor = None
-        fbo.depth_mask = True
-        ctx.depth_func = "<"
-
-    def _glare_forward(
-        self,
-        programs: _ForwardPrograms,
-        cameras: list[_Camera],
-        slot_lights: list[AnyLight],
-        t: dict[str, Any],
-        state: LightingState,
-        w: int,
-        h: int,
-    ) -> None:
-        """Glare around the emitters only: the blur has a finite support, so outside each
-        shell's screen rectangle grown by that support the glare is exactly zero and the
-        8-bit frame already written stays. Inside, the relit codes and the glare layer
-        (shells only) are shaded again into float targets, blurred and composited."""
-        sx, sy = sigma_pixels(state.glare.sigma, cameras[0].view.intrinsics)
-        support, align = self.glare.support((sx, sy), w, h)
-        inner: list[tuple[int, int, int, int] | None] = []
-        outer: list[tuple[int, int, int, int] | None] = []
-        for i, cam in enumerate(cameras):
-            fp = self._shell_rect(cam, slot_lights)
-            inner.append(None if fp is None else _grow(fp, support, i * w, w, h, 1))
-            outer.append(None if fp is None else _grow(fp, 2 * support, i * w, w, h, align))
-        if all(r is None for r in inner):
-            return
-        # the glare layer: zero in the outer rectangles but for the shells' relit codes
-        layer_fbo = t["layer_fbo"]
-        layer_fbo.depth_mask = False  # clear() would clear the shared depth buffer too
-        layer_fbo.use()
-        for r in outer:
-            if r is not None:
-                layer_fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=r)
-        self._shade_forward(
-            programs, cameras, slot_lights, layer_fbo, w, h, outer, codes=True, shells_only=True
-        )
-        self._shade_forward(programs, cameras, slot_lights, t["relit_fbo"], w, h, inner, codes=True)
-        self.ctx.disable(self.ctx.DEPTH_TEST)
-        self.glare.run(
-            t["relit"],
-            t["layer"],
-            w,
-            (sx, sy),
-            state.glare.strength,
-            t["final_fbo"],
-            regions=[(a, b) for a, b in zip(inner, outer, strict=True) if a and b],
-        )
-
-    def _shell_rect(
-        self, cam: _Camera, slot_lights: list[AnyLight]
-    ) -> tuple[int, int, int, int] | None:
-        """Pixel rectangle (x0, y0, x1, y1, exclusive ends, within the eye) that
-        holds every shell pixel of this view, or None when no shell is in view: the
-        projected corners of the proxy cube, which encloses the sphere; the whole eye when
-        a shell reaches behind the camera."""
-        intr = cam.view.intrinsics
-        w, h = intr.width, intr.height
-        box: list[float] | None = None
-        for light in slot_lights:
-            if not isinstance(light, Emitter):
-                continue
-            r = light.shell_radius * 1.01
-            corners = np.array(
-                [[x, y, z] for x in (-r, r) for y in (-r, r) for z in (-r, r)]
-            ) + np.asarray(light.position, dtype=np.float64)
-            c = cam.view.pose.to_camera(corners)
-            if (c[:, 2] <= 1e-9).any():
-                if (c[:, 2] <= 0).all():
-                    continue
-                return (0, 0, w, h)
-            u = intr.fx * c[:, 0] / c[:, 2] + intr.cx
-            v = intr.fy * c[:, 1] / c[:, 2] + intr.cy
-            # framebuffer rows are image rows (geometry.gl_projection)
-            x0, x1 = float(u.min()) - 1.0, float(u.max()) + 2.0
-            y0, y1 = float(v.min()) - 1.0, float(v.max()) + 2.0
-            if x1 < 0 or y1 < 0 or x0 > w or y0 > h:
-                continue
-            box = (
-                [x0, y0, x1, y1]
-                if box is None
-                else [min(box[0], x0), min(box[1], y0), max(box[2], x1), max(box[3], y1)]
+            draw_shells(
+                self._shell_prog, self._shell_vao, cam, slot_lights, self.scene.material_index
             )
-        if box is None:
-            return None
-        x0, y0 = max(0, math.floor(box[0])), max(0, math.floor(box[1]))
-        x1, y1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
-        if x1 <= x0 or y1 <= y0:
-            return None
-        return (x0, y0, x1, y1)
-
-    def _depth_range(self, views: Sequence[View]) -> tuple[float, float]:
-        """Near and far planes that hold the whole scene for every view."""
-        lo, hi = self.gpu.bbox
-        corners = np.array(
-            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
-        )
-        far = max(float(np.linalg.norm(corners - v.pose.position, axis=1).max()) for v in views)
-        far = far * 1.05 + 1.0
-        return max(far * 1e-6, 1e-4), far
 
     def _frame_uniforms(
         self,
@@ -939,6 +644,7 @@ class GlEngine:
         self._shell_prog.release()
         self._gbuffer_vao.release()
         self._gbuffer_prog.release()
+        self.forward.release()
         self.glare.release()
         if self.illum is not None:
             self.illum.release()

@@ -115,10 +115,24 @@ class SceneGpu:
         order = np.argsort(group, kind="stable")
         rows = rows.reshape(-1, 3, rows.shape[1])[order].reshape(-1, rows.shape[1])
         group = group[order]
+        all_table = np.array(
+            [
+                all(
+                    isinstance(ch, TableResponse)
+                    for ch in (m.response.r, m.response.g, m.response.b)
+                )
+                for m in scene.materials
+            ]
+        )
         self.draws: dict[tuple[int, bool], tuple[int, int]] = {}
+        # groups of table materials whose every channel is a table need no closed forms
+        self.only_tables: dict[tuple[int, bool], bool] = {}
         for g in np.unique(group):
             idx = np.flatnonzero(group == g)
-            self.draws[(int(g // 2), bool(g % 2))] = (3 * int(idx[0]), 3 * len(idx))
+            key = (int(g // 2), bool(g % 2))
+            self.draws[key] = (3 * int(idx[0]), 3 * len(idx))
+            mats = np.unique(rows[3 * idx, 9].astype(int))
+            self.only_tables[key] = key[1] and bool(all_table[mats].all())
         self._objects: list[Any] = []
         self.vbo = self._keep(ctx.buffer(rows.tobytes()))
         self.n_vertices = len(rows)

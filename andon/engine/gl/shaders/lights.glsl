@@ -11,7 +11,8 @@
 #if N_LIGHTS > 0
 uniform vec4 u_lights[N_LIGHTS * 7];
 
-// Each slot's light kind, shadow kind (0 none) and IES use (0, 1), fixed when the program
+// Each slot's light kind, shadow kind (0 none) and IES use (0 none, 1, 2 axially symmetric:
+// no azimuth to compute), fixed when the program
 // is built (SLOT_KINDS, SLOT_SHADOWS, SLOT_IES: comma lists): with the loops unrolled the
 // branches on them fold away, which matters on a software rasteriser that runs both sides
 // of every branch. Without them the values are read from u_lights per pixel.
@@ -44,14 +45,6 @@ vec2 tile_uv(float tile, vec2 st, float res) {
     return (cell * u_atlas.y + texel) / u_atlas.zw;
 }
 
-// cube faces: forward, right, up (must match andon/engine/gl/shadows.py CUBE_FACES)
-const vec3 CUBE_F[6] = vec3[6](vec3(1, 0, 0), vec3(-1, 0, 0), vec3(0, 1, 0), vec3(0, -1, 0),
-                               vec3(0, 0, 1), vec3(0, 0, -1));
-const vec3 CUBE_R[6] = vec3[6](vec3(0, 1, 0), vec3(0, -1, 0), vec3(-1, 0, 0), vec3(1, 0, 0),
-                               vec3(1, 0, 0), vec3(1, 0, 0));
-const vec3 CUBE_U[6] = vec3[6](vec3(0, 0, 1), vec3(0, 0, 1), vec3(0, 0, 1), vec3(0, 0, 1),
-                               vec3(0, 1, 0), vec3(0, -1, 0));
-
 float visibility(int i, vec3 p, vec3 n, vec3 lp) {
     vec4 s = u_lights[i * 7 + 5];
     vec4 z = u_lights[i * 7 + 6];
@@ -72,12 +65,21 @@ float visibility(int i, vec3 p, vec3 n, vec3 lp) {
         st = vec2(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz)) / (fz * z.y);
         if (any(greaterThan(abs(st), vec2(1.0)))) return 0.0;  // outside the spot's map
     } else if (kind == 2) {
+        // the face of the major axis, (right, up) / forward of that face (CUBE_FACES in
+        // shadows.py), written out: on a software rasteriser an indexed constant costs more
         vec3 a = abs(dir);
-        int f = a.x >= a.y && a.x >= a.z ? (dir.x >= 0.0 ? 0 : 1)
-              : (a.y >= a.z ? (dir.y >= 0.0 ? 2 : 3) : (dir.z >= 0.0 ? 4 : 5));
-        float fz = dot(dir, CUBE_F[f]);
-        st = vec2(dot(dir, CUBE_R[f]), dot(dir, CUBE_U[f])) / fz;
-        tile += float(f);
+        float face;
+        if (a.x >= a.y && a.x >= a.z) {
+            face = dir.x >= 0.0 ? 0.0 : 1.0;
+            st = vec2(dir.x >= 0.0 ? dir.y : -dir.y, dir.z) / a.x;
+        } else if (a.y >= a.z) {
+            face = dir.y >= 0.0 ? 2.0 : 3.0;
+            st = vec2(dir.y >= 0.0 ? -dir.x : dir.x, dir.z) / a.y;
+        } else {
+            face = dir.z >= 0.0 ? 4.0 : 5.0;
+            st = vec2(dir.x, dir.z >= 0.0 ? dir.y : -dir.y) / a.z;
+        }
+        tile += face;
     } else {
         vec3 ax = u_lights[i * 7 + 2].xyz;
         vec3 bx = u_lights[i * 7 + 3].xyz;
@@ -96,11 +98,12 @@ float light_intensity(int i, vec3 dir) {
     float intensity = c.w;
 #if defined HAS_IES
     float layer = u_lights[i * 7 + 5].x;
-    if (IES_OF(i) == 1) {
+    if (IES_OF(i) > 0) {
         vec3 local = vec3(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz),
                           dot(dir, a.xyz));
         float theta = acos(clamp(local.z, -1.0, 1.0));
-        float psi = atan(local.y, local.x);
+        // 2: axially symmetric (type C, one horizontal plane): ψ does not matter
+        float psi = IES_OF(i) == 2 ? 0.0 : atan(local.y, local.x);
         vec2 uv = vec2((theta / 3.14159265358979 * (u_ies_size.x - 1.0) + 0.5) / u_ies_size.x,
                        psi / 6.28318530717959 + 0.5 / u_ies_size.y);
         intensity *= texture(u_ies, vec3(uv, layer)).r;

@@ -32,24 +32,35 @@ Curves material_curves(int m) {
     return c;
 }
 
+// ONLY_TABLES: every channel of every material drawn is a table (no closed forms compiled)
 float curve_forward(vec4 a, vec4 b, float e) {
 #if defined HAS_TABLE
+#if !defined ONLY_TABLES
     if (a.x == 2.0) {
+#endif
         float u = pow(clamp(e / b.x, 0.0, 1.0), a.w);
         float x = (u * float(LUT_SIZE - 1) + 0.5) / float(LUT_SIZE);
         return texture(u_lut, vec2(x, (b.w + 0.5) / float(N_TABLE_ROWS))).r;
+#if !defined ONLY_TABLES
     }
 #endif
+#endif
+#if !defined ONLY_TABLES
     if (e >= b.x) return b.z;
     return clamp(a.z + a.y * pow(max(e, 0.0), a.w), b.y, b.z);
+#endif
 }
 
 float curve_inverse(vec4 a, vec4 b, float c) {
 #if defined HAS_TABLE
+#if !defined ONLY_TABLES
     if (a.x == 2.0)
+#endif
         return texelFetch(u_inverse, ivec2(int(clamp(c, 0.0, 255.0) + 0.5), int(b.w)), 0).r;
 #endif
+#if !defined ONLY_TABLES
     return clamp(pow(max(c - a.z, 0.0) / a.y, 1.0 / a.w), 0.0, b.x);
+#endif
 }
 
 vec3 forward3(Curves m, vec3 e) {

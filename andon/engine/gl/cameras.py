@@ -1,0 +1,164 @@
+"""Per-frame camera matrices of the views and the draws every path shares: geometry
+uniforms and the exact emitter spheres (shell.glsl). Positions are relative to the frame
+origin (the first view's camera), vertices relative to the scene anchor (DESIGN.md §3)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from andon.engine.geometry import gl_projection
+from andon.engine.lighting import Emitter, PointLight, SpotLight
+from andon.engine.reference import View
+
+AnyLight = PointLight | SpotLight | Emitter
+Rect = tuple[int, int, int, int]
+
+
+@dataclass(frozen=True)
+class Camera:
+    """One view's matrices for a frame (positions relative to the frame origin, metres)."""
+
+    view: View
+    origin: NDArray[np.float64]
+    clip_from_origin: NDArray[np.float64]
+    clip_from_anchor: NDArray[np.float64]
+    anchor_rel: NDArray[np.float64]
+    eye_rel: NDArray[np.float64]
+    forward: NDArray[np.float64]
+    near: float
+    far: float
+
+
+def depth_range(
+    bbox: tuple[NDArray[np.float64], NDArray[np.float64]], views: Sequence[View]
+) -> tuple[float, float]:
+    """Near and far planes (m) that hold the whole scene `bbox` for every view."""
+    lo, hi = bbox
+    corners = np.array(
+        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    )
+    far = max(float(np.linalg.norm(corners - v.pose.position, axis=1).max()) for v in views)
+    far = far * 1.05 + 1.0
+    return max(far * 1e-6, 1e-4), far
+
+
+def frame_cameras(
+    views: Sequence[View],
+    origin: NDArray[np.float64],
+    anchor: NDArray[np.float64],
+    bbox: tuple[NDArray[np.float64], NDArray[np.float64]],
+) -> list[Camera]:
+    """Each view's matrices for a frame whose origin is `origin` (world, m)."""
+    anchor_rel = anchor - origin
+    near, far = depth_range(bbox, views)
+    translate = np.eye(4)
+    translate[:3, 3] = anchor_rel
+    out = []
+    for v in views:
+        eye_rel = np.asarray(v.pose.position, dtype=np.float64) - origin
+        r = v.pose.rotation
+        view = np.eye(4)
+        view[:3, :3] = r.T
+        view[:3, 3] = -r.T @ eye_rel
+        clip_from_origin = gl_projection(v.intrinsics, near, far) @ view
+        out.append(
+            Camera(
+                view=v,
+                origin=origin,
+                clip_from_origin=clip_from_origin,
+                clip_from_anchor=clip_from_origin @ translate,
+                anchor_rel=anchor_rel,
+                eye_rel=eye_rel,
+                forward=r[:, 2],
+                near=near,
+                far=far,
+            )
+        )
+    return out
+
+
+def geometry_uniforms(prog: Any, cam: Camera) -> None:
+    """The clip transform of anchor-relative vertices (and the anchor's offset, if used)."""
+    prog["u_clip_from_anchor"].write(cam.clip_from_anchor.T.astype(np.float32).tobytes())
+    if "u_anchor_to_origin" in prog:
+        prog["u_anchor_to_origin"].value = tuple(cam.anchor_rel.astype(np.float32))
+
+
+def draw_shells(
+    prog: Any,
+    vao: Any,
+    cam: Camera,
+    slot_lights: Sequence[AnyLight],
+    material_index: Callable[[str], int],
+) -> None:
+    """Draw the sphere of every emitter among `slot_lights` (its slot is its index)."""
+    for slot, light in enumerate(slot_lights):
+        if not isinstance(light, Emitter):
+            continue
+        centre = np.asarray(light.position, dtype=np.float64) - cam.origin
+        prog["u_sphere"].value = (*centre.astype(np.float32), light.shell_radius)
+        prog["u_clip_from_origin"].write(cam.clip_from_origin.T.astype(np.float32).tobytes())
+        prog["u_eye"].value = tuple(cam.eye_rel.astype(np.float32))
+        prog["u_forward"].value = tuple(cam.forward.astype(np.float32))
+        prog["u_depth"].value = (cam.near, cam.far)
+        if "u_material" in prog:
+            prog["u_material"].value = float(material_index(light.shell_material))
+            prog["u_slot"].value = float(slot)
+        vao.render()
+
+
+def shell_rect(cam: Camera, slot_lights: Sequence[AnyLight]) -> Rect | None:
+    """Pixel rectangle (x0, y0, x1, y1, exclusive ends, within the eye) that holds every
+    shell pixel of this view, or None when no shell is in view: the projected corners of
+    the proxy cube, which encloses the sphere; the whole eye when a shell reaches behind
+    the camera. Framebuffer rows are image rows (geometry.gl_projection)."""
+    intr = cam.view.intrinsics
+    w, h = intr.width, intr.height
+    box: list[float] | None = None
+    for light in slot_lights:
+        if not isinstance(light, Emitter):
+            continue
+        r = light.shell_radius * 1.01
+        corners = np.array(
+            [[x, y, z] for x in (-r, r) for y in (-r, r) for z in (-r, r)]
+        ) + np.asarray(light.position, dtype=np.float64)
+        c = cam.view.pose.to_camera(corners)
+        if (c[:, 2] <= 1e-9).any():
+            if (c[:, 2] <= 0).all():
+                continue
+            return (0, 0, w, h)
+        u = intr.fx * c[:, 0] / c[:, 2] + intr.cx
+        v = intr.fy * c[:, 1] / c[:, 2] + intr.cy
+        x0, x1 = float(u.min()) - 1.0, float(u.max()) + 2.0
+        y0, y1 = float(v.min()) - 1.0, float(v.max()) + 2.0
+        if x1 < 0 or y1 < 0 or x0 > w or y0 > h:
+            continue
+        box = (
+            [x0, y0, x1, y1]
+            if box is None
+            else [min(box[0], x0), min(box[1], y0), max(box[2], x1), max(box[3], y1)]
+        )
+    if box is None:
+        return None
+    x0, y0 = max(0, math.floor(box[0])), max(0, math.floor(box[1]))
+    x1, y1 = min(w, math.ceil(box[2])), min(h, math.ceil(box[3]))
+    if x1 <= x0 or y1 <= y0:
+        return None
+    return (x0, y0, x1, y1)
+
+
+def grow_rect(rect: Rect, by: int, x_offset: int, w: int, h: int, align: int) -> Rect:
+    """`rect` (x0, y0, x1, y1 within one eye of w × h) grown by `by` pixels, clamped to the
+    eye, aligned outwards to multiples of `align`, as (x, y, width, height) in the
+    side-by-side frame whose eye starts at `x_offset`."""
+    x0 = max(0, (rect[0] - by) // align * align)
+    y0 = max(0, (rect[1] - by) // align * align)
+    x1 = min(w, -(-(rect[2] + by) // align) * align)
+    y1 = min(h, -(-(rect[3] + by) // align) * align)
+    return (x_offset + x0, y0, x1 - x0, y1 - y0)

@@ -1,0 +1,245 @@
+"""The forward path of the GL engine: a depth pre-pass, then each visible pixel shaded once
+where it is rasterised (no G-buffer), and glare worked only around the emitters.
+
+Programs are specialised per triangle group (layer, table materials or not), so table
+lookups run only on table materials' pixels: llvmpipe runs both sides of every branch. The
+shading pass tests depth for equality with the pre-pass, whose program computes the same
+invariant clip position; where triangles tie at the stored depth the pre-pass keeps the
+first drawn (as the G-buffer does) and the shading pass draws in reverse, so that the same
+triangle wins.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+from andon.engine.gl.cameras import (
+    AnyLight,
+    Camera,
+    Rect,
+    draw_shells,
+    geometry_uniforms,
+    grow_rect,
+    shell_rect,
+)
+from andon.engine.gl.glare_pass import GlarePass
+from andon.engine.gl.scene_gpu import SceneGpu
+from andon.engine.gl.shaders import build_program
+
+Draw = tuple[Any, Any, int, int]  # program, vertex array, first vertex (or index), count
+
+
+@dataclass(frozen=True)
+class ForwardPrograms:
+    """The programs of one frame's variant: per triangle group in vertex-buffer order and
+    in reverse (triangles too, over the reversed index buffer), the shells', the
+    background's."""
+
+    groups: list[Draw]
+    reversed_groups: list[Draw]
+    shell: tuple[Any, Any]
+    background: tuple[Any, Any]
+
+    def all(self) -> list[Any]:
+        """Every program of the frame's shading passes."""
+        return [d[0] for d in self.groups] + [self.shell[0], self.background[0]]
+
+
+class ForwardPath:
+    """Owns the forward programs and their vertex arrays (cached per variant) on the
+    engine's GL thread; `release()` frees them."""
+
+    def __init__(
+        self,
+        ctx: Any,
+        gpu: SceneGpu,
+        material_index: Callable[[str], int],
+        default_material: int,
+        glare: GlarePass,
+    ) -> None:
+        self.ctx = ctx
+        self.gpu = gpu
+        self.material_index = material_index
+        self.default_material = default_material
+        self.glare_pass = glare
+        self._cache: dict[tuple[Any, ...], tuple[Any, Any, Any]] = {}
+
+    def _program(self, name: str, defines: dict[str, Any]) -> tuple[Any, Any, Any]:
+        key = (name, *sorted(defines.items()))
+        if key not in self._cache:
+            prog = build_program(self.ctx, name, defines)
+            layout: list[tuple[Any, ...]]
+            if name == "forward.glsl":
+                attrs = ("in_position", "in_normal", "in_uv", "in_ids")
+                layout = [(self.gpu.vbo, "3f 3f 2f 3f", *attrs)]
+            elif name == "shell.glsl":
+                layout = [(self.gpu.cube, "3f", "in_corner")]
+            elif name == "depth.glsl":
+                layout = [(self.gpu.vbo, "3f 32x", "in_position")]
+            else:
+                layout = []
+            # a variant may not read every attribute (CG objects have no lightmap uv)
+            vao = self.ctx.vertex_array(prog, layout, skip_errors=True)
+            rev = None
+            if name == "forward.glsl":
+                rev = self.ctx.vertex_array(
+                    prog, layout, self.gpu.reversed_ibo, 4, skip_errors=True
+                )
+            self._cache[key] = (prog, vao, rev)
+        return self._cache[key]
+
+    def programs(self, defines: dict[str, Any]) -> ForwardPrograms:
+        """The programs for a frame with the relight `defines` (engine.py)."""
+        base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
+        groups: list[Draw] = []
+        reversed_groups: list[Draw] = []
+        n = self.gpu.n_vertices
+        for (layer, table), (first, count) in self.gpu.draws.items():
+            d = dict(base, LAYER=layer, HAS_TABLE=table)
+            d["ONLY_TABLES"] = self.gpu.only_tables[(layer, table)]
+            prog, vao, rev = self._program("forward.glsl", d)
+            groups.append((prog, vao, first, count))
+            reversed_groups.append((prog, rev, n - first - count, count))
+        reversed_groups.reverse()
+        shell = self._program("shell.glsl", dict(base, FORWARD=True))[:2]
+        background = self._program(
+            "background.glsl",
+            {
+                "N_MAT": base["N_MAT"],
+                "HAS_TABLE": self.gpu.is_table_material(self.default_material),
+                "N_TABLE_ROWS": base["N_TABLE_ROWS"],
+                "LUT_SIZE": base["LUT_SIZE"],
+            },
+        )[:2]
+        return ForwardPrograms(groups, reversed_groups, shell, background)
+
+    def depth_prepass(self, cameras: Sequence[Camera], fbo: Any, w: int, h: int) -> None:
+        """Depth of the nearest surface or CG object per pixel of `fbo`, nothing else
+        (shells write their own depth in the first shading pass: they are small)."""
+        ctx = self.ctx
+        fbo.color_mask = (False, False, False, False)
+        fbo.depth_mask = True
+        fbo.use()
+        fbo.viewport = (0, 0, len(cameras) * w, h)
+        fbo.clear(depth=1.0)
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.depth_func = "<"
+        ctx.disable(ctx.CULL_FACE)
+        prog, vao, _ = self._program("depth.glsl", {})
+        for i, cam in enumerate(cameras):
+            fbo.viewport = (i * w, 0, w, h)
+            geometry_uniforms(prog, cam)
+            vao.render()
+        fbo.color_mask = (True, True, True, True)
+
+    def shade(
+        self,
+        programs: ForwardPrograms,
+        cameras: Sequence[Camera],
+        slot_lights: Sequence[AnyLight],
+        fbo: Any,
+        w: int,
+        h: int,
+        rects: Sequence[Rect | None] | None = None,
+        codes: bool = False,
+        shells_only: bool = False,
+        first_pass: bool = False,
+    ) -> None:
+        """Shade every visible pixel into `fbo` (8-bit, or unclipped codes with `codes`),
+        only inside each view's `rects` entry (x, y, w, h in the side-by-side frame) when
+        given, only the shells with `shells_only`. The depth pre-pass must have run, and
+        the `first_pass` after it adds the shells' depth."""
+        ctx = self.ctx
+        scale = 1.0 if codes else 1.0 / 255.0
+        for prog in programs.all():
+            prog["u_output_scale"].value = scale
+        fbo.depth_mask = False
+        fbo.use()
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.depth_func = "=="
+        for i, cam in enumerate(cameras):
+            rect = None if rects is None else rects[i]
+            if rects is not None and rect is None:
+                continue
+            fbo.viewport = (i * w, 0, w, h)
+            fbo.scissor = rect
+            inv_exposure = 1.0 / cam.view.exposure
+            if not shells_only:
+                for prog, vao, first, count in programs.reversed_groups:
+                    geometry_uniforms(prog, cam)
+                    if "u_inv_exposure" in prog:  # CG objects do not read the capture
+                        prog["u_inv_exposure"].value = inv_exposure
+                    vao.render(first=first, vertices=count)
+            # shells are not in the pre-pass: the first pass writes their depth over what
+            # they hide; later passes (glare) find it there and test for equality
+            if first_pass:
+                ctx.depth_func = "<"
+                fbo.depth_mask = True
+                fbo.use()
+            draw_shells(*programs.shell, cam, slot_lights, self.material_index)
+            if first_pass:
+                fbo.depth_mask = False
+                fbo.use()
+                ctx.depth_func = "=="
+            if not shells_only:
+                programs.background[0]["u_inv_exposure"].value = inv_exposure
+                programs.background[1].render(vertices=3)
+        fbo.scissor = None
+        fbo.depth_mask = True
+        ctx.depth_func = "<"
+
+    def glare(
+        self,
+        programs: ForwardPrograms,
+        cameras: Sequence[Camera],
+        slot_lights: Sequence[AnyLight],
+        targets: dict[str, Any],
+        sigma_px: tuple[float, float],
+        strength: float,
+        w: int,
+        h: int,
+    ) -> None:
+        """Glare around the emitters only: the blur has a finite support, so outside each
+        shell's screen rectangle grown by that support the glare is exactly zero and the
+        8-bit frame already written stays. Inside, the relit codes and the glare layer
+        (shells only) are shaded again into float targets, blurred and composited."""
+        support, align = self.glare_pass.support(sigma_px, w, h)
+        inner: list[Rect | None] = []
+        outer: list[Rect | None] = []
+        for i, cam in enumerate(cameras):
+            fp = shell_rect(cam, slot_lights)
+            inner.append(None if fp is None else grow_rect(fp, support, i * w, w, h, 1))
+            outer.append(None if fp is None else grow_rect(fp, 2 * support, i * w, w, h, align))
+        if all(r is None for r in inner):
+            return
+        # the glare layer: zero in the outer rectangles but for the shells' relit codes
+        layer_fbo = targets["layer_fbo"]
+        layer_fbo.depth_mask = False  # clear() would clear the shared depth buffer too
+        layer_fbo.use()
+        for r in outer:
+            if r is not None:
+                layer_fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=r)
+        self.shade(
+            programs, cameras, slot_lights, layer_fbo, w, h, outer, codes=True, shells_only=True
+        )
+        self.shade(programs, cameras, slot_lights, targets["relit_fbo"], w, h, inner, codes=True)
+        self.ctx.disable(self.ctx.DEPTH_TEST)
+        self.glare_pass.run(
+            targets["relit"],
+            targets["layer"],
+            w,
+            sigma_px,
+            strength,
+            targets["final_fbo"],
+            regions=[(a, b) for a, b in zip(inner, outer, strict=True) if a and b],
+        )
+
+    def release(self) -> None:
+        for prog, vao, rev in self._cache.values():
+            if rev is not None:
+                rev.release()
+            vao.release()
+            prog.release()
+        self._cache.clear()
