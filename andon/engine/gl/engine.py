@@ -606,10 +606,13 @@ class GlEngine:
         """Write the uniforms of `uniforms` that `prog` declares (bytes for arrays)."""
         for name, value in uniforms.items():
             if name in prog:
+                u = prog[name]
                 if isinstance(value, bytes):
-                    prog[name].write(value)
+                    # a compiler keeps only the part of an array a program reads (a program
+                    # of the first slots only): write that prefix
+                    u.write(value[: u.array_length * u.dimension * 4])
                 else:
-                    prog[name].value = value
+                    u.value = value
 
     # -- life cycle ----------------------------------------------------------------------
 

@@ -122,33 +122,72 @@ float light_intensity(int i, vec3 dir) {
     return intensity;
 }
 
-// Σ over lights at p (relative to the frame origin) with unit normal n; `own` is the light
-// slot whose shell this pixel is (-1 otherwise): lit from inside, unshadowed, full I.
-// `count` lights are evaluated: all of them, or (real surfaces) only the first N_LIVE, those
-// the illuminance map does not hold — slots are ordered so.
+// What light slot i adds at p (relative to the frame origin) with unit normal n; `own` is
+// the light slot whose shell this pixel is (-1 otherwise): lit from inside, unshadowed.
+vec3 light_term(int i, vec3 p, vec3 n, int own) {
+    vec4 pr = u_lights[i * 7];
+    vec3 v = pr.xyz - p;
+    float d2 = dot(v, v);
+    float d = sqrt(d2);
+    bool inside = i == own;
+    vec3 nn = inside ? -n : n;
+    vec3 w = d > 0.0 ? v / d : nn;
+    float cosi = dot(nn, w);
+    if (cosi <= 0.0) return vec3(0.0);
+    float e = light_intensity(i, -w) * cosi / max(d2, pr.w * pr.w);
+    if (e <= 0.0) return vec3(0.0);
+    vec4 s = u_lights[i * 7 + 5];
+    if (!inside) {
+        if (KIND_OF(i) == 2) e *= s.y;
+#if defined HAS_SHADOWS
+        if (SHADOW_OF(i) > 0 && d > pr.w) e *= visibility(i, p, n, pr.xyz);
+#endif
+    }
+    return e * u_lights[i * 7 + 1].rgb;
+}
+
+// Σ over the first `count` slots: all of them, or (real surfaces) only the first N_LIVE,
+// those the illuminance map does not hold — slots are ordered so.
 vec3 lights_illuminance(vec3 p, vec3 n, int own, int count) {
     vec3 sum = vec3(0.0);
-    for (int i = 0; i < count; ++i) {
-        vec4 pr = u_lights[i * 7];
-        vec3 v = pr.xyz - p;
-        float d2 = dot(v, v);
-        float d = sqrt(d2);
-        bool inside = i == own;
-        vec3 nn = inside ? -n : n;
-        vec3 w = d > 0.0 ? v / d : nn;
-        float cosi = dot(nn, w);
-        if (cosi <= 0.0) continue;
-        float e = light_intensity(i, -w) * cosi / max(d2, pr.w * pr.w);
-        if (e <= 0.0) continue;
-        vec4 s = u_lights[i * 7 + 5];
-        if (!inside) {
-            if (KIND_OF(i) == 2) e *= s.y;
-#if defined HAS_SHADOWS
-            if (SHADOW_OF(i) > 0 && d > pr.w) e *= visibility(i, p, n, pr.xyz);
-#endif
-        }
-        sum += e * u_lights[i * 7 + 1].rgb;
-    }
+    for (int i = 0; i < count; ++i) sum += light_term(i, p, n, own);
     return sum;
 }
+
+#if defined FIXED_COUNT
+// The same over FIXED_COUNT slots written out one by one, so that each slot's kind is a
+// constant and the code of the kinds it is not is never built (a compiler does not unroll
+// a loop this large).
+vec3 lights_fixed(vec3 p, vec3 n, int own) {
+    vec3 sum = vec3(0.0);
+#if FIXED_COUNT > 0
+    sum += light_term(0, p, n, own);
+#endif
+#if FIXED_COUNT > 1
+    sum += light_term(1, p, n, own);
+#endif
+#if FIXED_COUNT > 2
+    sum += light_term(2, p, n, own);
+#endif
+#if FIXED_COUNT > 3
+    sum += light_term(3, p, n, own);
+#endif
+#if FIXED_COUNT > 4
+    sum += light_term(4, p, n, own);
+#endif
+#if FIXED_COUNT > 5
+    sum += light_term(5, p, n, own);
+#endif
+#if FIXED_COUNT > 6
+    sum += light_term(6, p, n, own);
+#endif
+#if FIXED_COUNT > 7
+    sum += light_term(7, p, n, own);
+#endif
+#if FIXED_COUNT > 8
+    for (int i = 8; i < FIXED_COUNT; ++i) sum += light_term(i, p, n, own);
+#endif
+    return sum;
+}
+#endif
 #endif

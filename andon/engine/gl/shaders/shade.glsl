@@ -5,6 +5,11 @@
 // Layers: 0 background (no surface), 1 real surface, 2 CG object, 3 emitter shell.
 
 #include "response.glsl"
+#if defined LAYER && LAYER == 1
+#define FIXED_COUNT N_LIVE
+#elif defined LAYER
+#define FIXED_COUNT N_LIGHTS
+#endif
 #include "lights.glsl"
 
 uniform vec3 u_tone;
@@ -43,7 +48,12 @@ vec3 shade(Curves m, int layer, vec3 captured, float inv_exposure, vec3 p, vec3 
 #endif
     }
     vec3 delta = vec3(0.0);
-#if N_LIGHTS > 0
+    // Light loops get counts fixed at build time where the layer is (forward passes): a
+    // software rasteriser runs a loop body once even when no pixel needs it, so a loop of
+    // zero lights (real surfaces when every light is in the illuminance map) must not exist.
+#if N_LIGHTS > 0 && defined LAYER
+    delta += lights_fixed(p, n, LAYER == 3 ? obj : -1);
+#elif N_LIGHTS > 0
     delta += lights_illuminance(p, n, layer == 3 ? obj : -1, layer == 1 ? N_LIVE : N_LIGHTS);
 #endif
     if (layer == 1) {

@@ -27,6 +27,7 @@ uniform float u_material;
 uniform float u_slot;         // the emitter's light slot
 
 #if defined FORWARD
+#define LAYER 3
 #include "shade.glsl"
 uniform float u_output_scale;
 out vec4 o_color;
