@@ -329,62 +329,72 @@ def table(result: dict[str, Any]) -> str:
 
 
 def plot(result: dict[str, Any], path: Path) -> None:
-    """A PNG scatter of milliseconds per stereo frame against PSNR, one point per row."""
+    """A PNG scatter of milliseconds per stereo frame (log scale) against PSNR, one numbered
+    point per row, the numbers explained beside the plot."""
     import cv2
 
-    w, h, m = 1000, 640, 80
+    w, h, m, legend = 1400, 720, 80, 520
     img = np.full((h, w, 3), 255, np.uint8)
     rows = result["rows"]
-    xs = [r["ms_median"] for r in rows] + [b["numpy_ms_median"] for b in result["baselines"]]
-    ys = [min(r["psnr_db"], 80.0) for r in rows] + [b["numpy_psnr_db"] for b in result["baselines"]]
-    x0, x1 = 0.0, max(xs) * 1.1
+    base = result["baselines"]
+    xs = [r["ms_median"] for r in rows] + [b["numpy_ms_median"] for b in base]
+    xs += [b["null_ms_median"] for b in base]
+    ys = [min(r["psnr_db"], 80.0) for r in rows] + [b["numpy_psnr_db"] for b in base]
+    lx0, lx1 = math.log10(min(xs) / 1.5), math.log10(max(xs) * 1.5)
     y0, y1 = min(ys) - 2, max(ys) + 2
+    right = w - legend
 
     def px(x: float, y: float) -> tuple[int, int]:
         return (
-            int(m + (x - x0) / (x1 - x0) * (w - 2 * m)),
+            int(m + (math.log10(max(x, 1e-9)) - lx0) / (lx1 - lx0) * (right - 2 * m)),
             int(h - m - (y - y0) / (y1 - y0) * (h - 2 * m)),
         )
 
-    cv2.rectangle(img, (m, m), (w - m, h - m), (0, 0, 0), 1)
+    black = (0, 0, 0)
+    cv2.rectangle(img, (m, m), (right - m, h - m), black, 1)
     font = cv2.FONT_HERSHEY_SIMPLEX
     cv2.putText(
-        img, "ms per stereo frame (median)", (w // 2 - 150, h - 25), font, 0.6, (0, 0, 0), 1
+        img,
+        "ms per stereo frame (median, log scale)",
+        (right // 2 - 190, h - 25),
+        font,
+        0.6,
+        black,
+        1,
     )
-    cv2.putText(img, "PSNR vs float64 reference (dB)", (10, 40), font, 0.6, (0, 0, 0), 1)
+    cv2.putText(img, "PSNR vs float64 reference (dB)", (10, 40), font, 0.6, black, 1)
+    for e in range(math.floor(lx0), math.ceil(lx1) + 1):
+        for k in (1, 2, 5):
+            xv = k * 10.0**e
+            if lx0 <= math.log10(xv) <= lx1:
+                x = px(xv, y0)[0]
+                cv2.line(img, (x, h - m), (x, h - m + 5), black, 1)
+                cv2.putText(img, f"{xv:g}", (x - 10, h - m + 22), font, 0.45, black, 1)
     for k in range(5):
-        xv = x0 + (x1 - x0) * k / 4
         yv = y0 + (y1 - y0) * k / 4
-        cv2.putText(img, f"{xv:.0f}", (px(xv, y0)[0] - 10, h - m + 20), font, 0.45, (0, 0, 0), 1)
-        cv2.putText(img, f"{yv:.1f}", (10, px(x0, yv)[1] + 5), font, 0.45, (0, 0, 0), 1)
-    for r in rows:
+        cv2.putText(img, f"{yv:.1f}", (10, px(1.0, yv)[1] + 5), font, 0.45, black, 1)
+    for i, r in enumerate(rows, start=1):
         colour = (200, 60, 40) if r["resolution"][0] <= 640 else (40, 120, 200)
         p = px(r["ms_median"], min(r["psnr_db"], 80.0))
         cv2.circle(img, p, 5, colour, -1)
+        cv2.putText(img, str(i), (p[0] + 6, p[1] - 5), font, 0.4, colour, 1)
+        name = f"{i}. {r['config']} ({r['resolution'][0]}x{r['resolution'][1]})"
         cv2.putText(
             img,
-            r["config"][:34].encode("ascii", "replace").decode(),
-            (p[0] + 7, p[1] - 4),
+            name[:62].encode("ascii", "replace").decode(),
+            (right + 5, m + 16 * i),
             font,
             0.38,
             colour,
             1,
         )
-    for b in result["baselines"]:
+    for b in base:
         p = px(b["numpy_ms_median"], b["numpy_psnr_db"])
         cv2.drawMarker(img, p, (0, 140, 0), cv2.MARKER_SQUARE, 10, 2)
-        cv2.putText(
-            img,
-            f"NumPy {b['resolution'][0]}x{b['resolution'][1]}",
-            (p[0] + 7, p[1] - 4),
-            font,
-            0.4,
-            (0, 140, 0),
-            1,
-        )
+        label = f"NumPy {b['resolution'][0]}x{b['resolution'][1]}"
+        cv2.putText(img, label, (p[0] + 7, p[1] - 4), font, 0.4, (0, 140, 0), 1)
         n = px(b["null_ms_median"], y0 + 0.5)
-        cv2.drawMarker(img, n, (0, 0, 0), cv2.MARKER_TRIANGLE_UP, 10, 2)
-        cv2.putText(
-            img, f"null {b['resolution'][0]}", (n[0] + 7, n[1] - 4), font, 0.4, (0, 0, 0), 1
-        )
+        cv2.drawMarker(img, n, black, cv2.MARKER_TRIANGLE_UP, 10, 2)
+        label = f"null {b['resolution'][0]}"
+        cv2.putText(img, label, (n[0] + 7, n[1] - 4), font, 0.4, black, 1)
     cv2.imwrite(str(path), img)
