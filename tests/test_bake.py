@@ -453,7 +453,7 @@ def demo(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return build_demo(tmp_path_factory.mktemp("demo"), lightmap_resolution=24)
 
 
-def test_demo_lantern_bake_is_added_by_the_reference_with_live_scale_and_colour(
+def test_demo_lantern_bake_is_added_by_both_relighters_with_live_scale_and_colour(
     demo: Path,
 ) -> None:
     report = bake_scene(demo, settings=DIRECT, processes=2, progress=False)
@@ -477,6 +477,18 @@ def test_demo_lantern_bake_is_added_by_the_reference_with_live_scale_and_colour(
     # the lantern's body (CG object "lantern") is left out: the emitting mesh stands in
     rad = demo.parent / "bake" / "radiance"
     assert "cg_without_lantern.rad" in (rad / "bake.sh").read_text()
+    # the GL engine adds the baked lightmap with the same live scale and colour
+    from andon.engine.agreement import compare
+    from andon.engine.gl import GlEngine, GpuSettings
+    from andon.engine.reference import View
+
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    view = View(ref.capture(intr, pose), intr, pose)
+    with GlEngine(bundle, GpuSettings(illum_map=False)) as engine:
+        for state in (LightingState(), live):
+            out = engine.relight([view], state)[0]
+            a = compare(out, ref.relight([view], state)[0], view, state, ref)
+            assert a.unexplained == 0 and a.interior_within_1 >= 0.999, a
 
 
 def test_bake_geometry_is_the_bundle_geometry(demo: Path) -> None:

@@ -119,6 +119,28 @@ def test_andon_demo_command_writes_frames_and_reports_json(tmp_path: Path) -> No
     assert "000_left_captured.jpg" in frames and "002_right_relit.png" in frames
 
 
+def test_andon_demo_bake_replaces_the_direct_lantern_with_radiance_light(tmp_path: Path) -> None:
+    """`--bake draft` bakes the lantern with inter-reflections: in this bright room that adds
+    more than half again to the direct light the demo computes itself (docs/baking.md)."""
+    root = Path(__file__).resolve().parents[1]
+    out = tmp_path / "out"
+    args = ["--offline", "--out", str(out), "--scale", "0.1", "--fps", "0.5", "--json"]
+    result = subprocess.run(
+        [sys.executable, "-m", "andon", "demo", *args, "--bake", "draft"],
+        cwd=root,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
+    assert result.returncode == 0, result.stderr
+    assert 0.0 <= json.loads(result.stdout)["mean_abs_error_vs_truth"] < 2.0
+    baked = np.load(out / "scene" / "lantern.npy").astype(np.float64)
+    direct = np.load(build_demo(tmp_path / "direct").parent / "lantern.npy").astype(np.float64)
+    assert baked.shape == direct.shape
+    assert baked.mean() > 1.5 * direct.mean()
+    assert (out / "scene" / "bake" / "radiance" / "bake.sh").is_file()
+
+
 def test_andon_demo_rejects_bad_arguments(tmp_path: Path) -> None:
     root = Path(__file__).resolve().parents[1]
     result = subprocess.run(

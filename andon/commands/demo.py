@@ -41,7 +41,27 @@ def configure(parser: argparse.ArgumentParser) -> None:
         default="auto",
         help="relight with the GL engine, the float64 reference, or GL when available",
     )
+    parser.add_argument(
+        "--bake",
+        choices=("draft", "medium", "high"),
+        help="bake the lantern with Radiance (inter-reflections included) at this quality "
+        "instead of the direct-only lightmap the demo computes at once",
+    )
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
+
+
+def _build(out: Path, quality: str | None) -> Path:
+    """The demo scene in `out/scene`, its lantern baked with Radiance when `quality` is given."""
+    from andon.engine.demo import build_demo
+    from andon.progress import Progress
+
+    with Progress("build scene") as bar:
+        scene_path = build_demo(out / "scene", progress=bar.update)
+    if quality is not None:
+        from andon.engine.bake.lightmap_bake import PRESETS, bake_scene
+
+        bake_scene(scene_path, settings=PRESETS[quality])
+    return scene_path
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,13 +82,11 @@ def run_live(args: argparse.Namespace) -> int:
     from andon.client.demo_source import DemoCaptures, DemoPoses
     from andon.client.streaming import StreamClient, VideoSink
     from andon.engine.bundle import load_bundle
-    from andon.engine.demo import build_demo
     from andon.progress import Progress
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    with Progress("build scene") as bar:
-        scene_path = build_demo(out / "scene", progress=bar.update)
+    scene_path = _build(out, args.bake)
     bundle = load_bundle(scene_path)
     with Progress("captures") as bar:
         captures = DemoCaptures(bundle, keyframes=8, scale=args.scale, progress=bar.update)
@@ -173,7 +191,7 @@ def run_offline(args: argparse.Namespace) -> int:
 
     from andon.cli import CommandError
     from andon.engine.bundle import load_bundle
-    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+    from andon.engine.demo import demo_state, path_pose, view_poses
     from andon.engine.reference import ReferenceRelighter, View
     from andon.engine.renderer import open_renderer
     from andon.progress import Progress
@@ -188,8 +206,7 @@ def run_offline(args: argparse.Namespace) -> int:
     frames_dir = out / "frames"
     frames_dir.mkdir(parents=True, exist_ok=True)
     started = time.monotonic()
-    with Progress("build scene") as bar:
-        scene_path = build_demo(out / "scene", progress=bar.update)
+    scene_path = _build(out, args.bake)
     bundle = load_bundle(scene_path)
     scene = bundle.scene
     path = scene.camera_paths[0]
