@@ -623,13 +623,14 @@ class GlEngine:
         self._closed = True
         self.gl.park()
         for tgt in self._targets.values():
-            for name in (
+            for name in (  # framebuffers before what they hold
                 "final_fbo",
-                "final",
+                "layer_fbo",
+                "relit_fbo",
                 "gfbo",
+                "final",
                 "depth",
                 "captured",
-                "relit_fbo",
                 "relit",
                 "layer",
             ):
