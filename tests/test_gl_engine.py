@@ -406,6 +406,21 @@ def test_culled_lights_provably_change_nothing(gl: GlContext, make_bundle: Bundl
     assert culled >= 3  # the random draw culls some; each culled one changes < ½ code
 
 
+def test_the_culling_threshold_is_the_bound_of_every_curve(tmp_path: Path) -> None:
+    """Below `negligible_below_lux` no channel of the demo's curves (power, table, linear)
+    rises by half a code value; just above it one does (the threshold is tight)."""
+    from andon.engine.culling import code_bound, negligible_below_lux
+    from andon.engine.demo import build_demo
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=24))
+    curves = [m.response for m in bundle.scene.materials]
+    t = negligible_below_lux(curves)
+    assert 0.0 < t < 1.0  # gamma curves rise steeply from black
+    for delta in np.geomspace(t * 1e-6, t, 25):
+        assert code_bound(curves, float(delta)) < 0.5
+    assert code_bound(curves, t * 1.001) >= 0.5
+
+
 def test_demo_scene_agrees_for_both_eyes(gl: GlContext, tmp_path: Path) -> None:
     from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
 

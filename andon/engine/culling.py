@@ -6,7 +6,10 @@ and its own shell), I_max its peak intensity, c_max its largest colour channel a
 transparency (emitters). A material's code value then moves by at most
 ω_f(ΔE_max) = max_E f(E + ΔE_max) − f(E) (the curve's modulus of continuity, exact for
 every kind of illuminance–RGB model). A light whose ω is below half a code value for every
-material cannot change any rounded pixel by more than that, and is skipped.
+material cannot change any rounded pixel by more than that, and is skipped. Since every
+curve is non-decreasing, ω grows with ΔE: the engine finds once, per scene, the ΔE below
+which ω stays under half a code value (`negligible_below_lux`) and compares each light's
+bound with it, with no curve evaluated per frame.
 """
 
 from __future__ import annotations
@@ -14,7 +17,6 @@ from __future__ import annotations
 import numpy as np
 from numpy.typing import NDArray
 
-from andon.engine.lighting import Emitter
 from andon.engine.response import LinearResponse, PowerResponse, RgbResponse, TableResponse
 
 CULL_CODE_THRESHOLD = 0.5
@@ -59,16 +61,24 @@ def light_bound_lux(
     return peak_cd / max(d * d, radius * radius)
 
 
-def negligible(
-    light: object,
-    peak_cd: float,
-    bbox: tuple[NDArray[np.float64], NDArray[np.float64]],
-    responses: list[RgbResponse],
-    threshold: float = CULL_CODE_THRESHOLD,
-) -> bool:
-    """True when `light` provably moves no code value by `threshold` or more."""
-    pos = np.asarray(light.position, dtype=np.float64)  # type: ignore[attr-defined]
-    color = max(light.color)  # type: ignore[attr-defined]
-    shell = light.shell_radius if isinstance(light, Emitter) else None
-    bound = light_bound_lux(pos, light.radius, peak_cd * color, bbox, shell)  # type: ignore[attr-defined]
-    return code_bound(responses, bound) < threshold
+def negligible_below_lux(
+    responses: list[RgbResponse], threshold: float = CULL_CODE_THRESHOLD
+) -> float:
+    """A ΔE (lux) below which no material's code moves by `threshold` or more.
+
+    Every model is non-decreasing, so the largest rise over a window of δ lux grows with δ
+    and `code_bound(responses, δ) < threshold` holds for all δ below the value returned (found
+    by bisection and checked there): a light whose `light_bound_lux` lies below it is
+    negligible, with no curve evaluated per frame. Slightly conservative: it may keep a light
+    that `negligible` would skip.
+    """
+    lo, hi = 0.0, 1.0
+    while code_bound(responses, hi) < threshold and hi < 1e12:
+        lo, hi = hi, hi * 16.0
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        if code_bound(responses, mid) < threshold:
+            lo = mid
+        else:
+            hi = mid
+    return lo

@@ -23,7 +23,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from andon.engine.bundle import SceneBundle
-from andon.engine.culling import negligible
+from andon.engine.culling import light_bound_lux, negligible_below_lux
 from andon.engine.errors import InputError
 from andon.engine.geometry import photometric_frame
 from andon.engine.gl.cameras import (
@@ -161,6 +161,11 @@ class GlEngine:
         self._last_frame: tuple[list[Camera], list[AnyLight], int, int] | None = None
         self._targets: dict[tuple[int, int, bool], dict[str, Any]] = {}
         self._virtual_cg = self._virtual_cg_illuminance()
+        # lights adding less than this anywhere are skipped (culling.py)
+        self._cull_lux = negligible_below_lux(self.gpu.materials)
+        # f⁻¹(f(E estimate)) of each material, the real-illuminance estimate of shells
+        e = np.asarray(self.scene.cg_real_illuminance, dtype=np.float64)[None]
+        self._shell_e = [f.inverse(f.forward(e))[0] for f in self.gpu.materials]
         self.illum: IlluminanceMap | None = None
         if self.settings.illum_map and bundle.surface.uv is not None:
             self.illum = IlluminanceMap(self.ctx, self.gpu, self.settings.illum_map_resolution)
@@ -225,8 +230,10 @@ class GlEngine:
             return lights, 0
         kept = []
         for light in lights:
-            peak = self._peak(light)
-            if negligible(light, peak, self.gpu.bbox, self.gpu.materials):
+            pos = np.asarray(light.position, dtype=np.float64)
+            shell = light.shell_radius if isinstance(light, Emitter) else None
+            peak = self._peak(light) * max(light.color)
+            if light_bound_lux(pos, light.radius, peak, self.gpu.bbox, shell) < self._cull_lux:
                 continue
             kept.append(light)
         return kept, len(lights) - len(kept)
@@ -578,9 +585,7 @@ class GlEngine:
             shell_e = np.zeros((len(slot_lights), 3), dtype=np.float32)
             for i, light in enumerate(slot_lights):
                 if isinstance(light, Emitter):
-                    f = self.gpu.materials[self.scene.material_index(light.shell_material)]
-                    e = np.asarray(self.scene.cg_real_illuminance, dtype=np.float64)
-                    shell_e[i] = f.inverse(f.forward(e[None]))[0]
+                    shell_e[i] = self._shell_e[self.scene.material_index(light.shell_material)]
             u["u_virtual_e_shell"] = shell_e.tobytes()
         if self.gpu.ies is not None:
             bind("u_ies", self.gpu.ies)
