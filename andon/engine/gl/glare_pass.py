@@ -96,8 +96,19 @@ class GlarePass:
             if regions is None:
                 vao.render(vertices=3)
                 return
-            for rect_in, rect_out in regions:
-                x, y, rw, rh = rect_in if inner else rect_out
+            if inner:
+                rects = [r for r, _ in regions]
+            else:
+                # Downsampling and blurring run once over the box around every outer
+                # rectangle (each pass has a fixed cost on a software rasteriser): what they
+                # compute between the rectangles reads stale texels, but the composite reads
+                # only results whose every input lies in an outer rectangle.
+                x0 = min(r[0] for _, r in regions)
+                y0 = min(r[1] for _, r in regions)
+                x1 = max(r[0] + r[2] for _, r in regions)
+                y1 = max(r[1] + r[3] for _, r in regions)
+                rects = [(x0, y0, x1 - x0, y1 - y0)]
+            for x, y, rw, rh in rects:
                 fbo.scissor = (x // scale, y // scale, -(-rw // scale), -(-rh // scale))
                 vao.render(vertices=3)
             fbo.scissor = None
