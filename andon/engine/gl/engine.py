@@ -32,6 +32,7 @@ from andon.engine.gl.cameras import (
     draw_shells,
     frame_cameras,
     geometry_uniforms,
+    shell_rect,
 )
 from andon.engine.gl.context import GlContext
 from andon.engine.gl.forward import ForwardPath
@@ -336,29 +337,6 @@ class GlEngine:
         stats.illum_map_renders = self.illum.renders - before
         return {i for i, _ in chosen}
 
-    def _emitters_in_view(self, lights: Sequence[AnyLight], views: Sequence[View]) -> bool:
-        """Whether any emitter's sphere can cover a pixel of any view (a conservative test
-        against each view's frustum)."""
-        for light in lights:
-            if not isinstance(light, Emitter):
-                continue
-            for v in views:
-                c = v.pose.to_camera(np.asarray(light.position))
-                r = light.shell_radius
-                if c[2] + r <= 0:
-                    continue
-                intr = v.intrinsics
-                z = max(c[2], 1e-9)
-                # the sphere's projected centre and a generous radius in pixels
-                u = intr.fx * c[0] / z + intr.cx
-                w = intr.fy * c[1] / z + intr.cy
-                if c[2] - r <= 0:
-                    return True
-                rad = max(intr.fx, intr.fy) * r / math.sqrt(max(c[2] ** 2 - r * r, 1e-18)) + 2
-                if -rad <= u <= intr.width + rad and -rad <= w <= intr.height + rad:
-                    return True
-        return False
-
     def _sync(self) -> float:
         if self.settings.profile:
             self.ctx.finish()
@@ -421,7 +399,10 @@ class GlEngine:
         stats.lights_used = len(lights)
         emitters = [x for x in lights if isinstance(x, Emitter)]
         shells = [x for x in state.lights if isinstance(x, Emitter) and x.enabled]
-        glare = state.glare.strength > 0 and bool(shells) and self._emitters_in_view(shells, views)
+        cameras = frame_cameras(views, origin, self.gpu.anchor, self.gpu.bbox)
+        glare = state.glare.strength > 0 and any(
+            shell_rect(cam, shells) is not None for cam in cameras
+        )
         stats.glare = glare
         t = self._targets_for(n * w, h, glare)
         self._last_target = t
@@ -463,7 +444,6 @@ class GlEngine:
             **_slot_defines(slot_lights, shadow_slots, self.bundle),
         }
         stats.variant = defines
-        cameras = frame_cameras(views, origin, self.gpu.anchor, self.gpu.bbox)
         self._last_frame = (cameras, slot_lights, w, h)
         if self.settings.forward:
             programs = self.forward.programs(defines)
