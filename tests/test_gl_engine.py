@@ -339,7 +339,8 @@ def test_stereo_pair_in_one_submission_matches_single_views(
     bundle = load_bundle(scene)
     img = np.full((INTR.height, INTR.width, 3), 70, np.uint8)
     with GlEngine(bundle, context=gl) as engine:
-        engine.relight([View(img, INTR, left)], state)  # lights still from here on
+        for _ in range(3):  # from here on every light is still, its shadow tiles settled
+            engine.relight([View(img, INTR, left)], state)
         pair = engine.relight([View(img, INTR, left), View(img, INTR, right)], state)
         single = [engine.relight([View(img, INTR, p)], state)[0] for p in (left, right)]
     for a, b in zip(pair, single, strict=True):
@@ -357,12 +358,14 @@ def test_still_lights_reuse_their_shadow_tiles(gl: GlContext, make_bundle: Bundl
     with GlEngine(bundle, context=gl) as engine:
         engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot)))
         assert engine.stats.shadow_tiles_rendered == 7  # a cube map and a spot tile
-        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=1))
-        assert engine.stats.shadow_tiles_rendered == 7  # still now: full resolution
-        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=2))
+        for version in (1, 2):  # still now: full resolution, one light a frame
+            engine.relight(
+                [View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=version)
+            )
+        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=3))
         assert engine.stats.shadow_tiles_rendered == 0
         moved = spot.model_copy(update={"position": (-1.0, 0.1, 1.5)})
-        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, moved), version=3))
+        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, moved), version=4))
         assert engine.stats.shadow_tiles_rendered == 1
         assert engine.stats.variant["HAS_SHADOWS"] is True
         engine.relight(
@@ -371,6 +374,12 @@ def test_still_lights_reuse_their_shadow_tiles(gl: GlContext, make_bundle: Bundl
         )
         assert engine.stats.variant["HAS_SHADOWS"] is False
         assert engine.stats.glare is False
+    # two lights stopping together get their full-resolution tiles on successive frames
+    with GlEngine(bundle, context=gl) as engine:
+        for version, tiles in ((0, 7), (1, 6), (2, 1), (3, 0)):
+            state = LightingState(lights=(point, spot), version=version)
+            engine.relight([View(img, INTR, DOWN)], state)
+            assert engine.stats.shadow_tiles_rendered == tiles
     settings = GpuSettings(shadow_moving_resolution=0)  # moving lights at full resolution
     with GlEngine(bundle, settings, context=gl) as engine:
         for version, tiles in ((0, 7), (1, 0)):

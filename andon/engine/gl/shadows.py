@@ -7,7 +7,7 @@ every kind is compared the same way, with hardware 2×2 filtering (one `sampler2
 fetch). Tiles are rendered relative to the scene anchor and re-rendered only when their
 light's position, aim or cone changed: a still light costs nothing per frame. A light that
 changed is rendered at `shadow_moving_resolution` (cheaper, softer edges while it moves);
-the first frame it is unchanged its tiles are rendered again at full resolution.
+once it is unchanged its tiles are rendered again at full resolution, one light a frame.
 """
 
 from __future__ import annotations
@@ -138,6 +138,7 @@ class ShadowAtlas:
         tile = 0
         full = self.res
         moving = min(self.settings.shadow_moving_resolution or full, full)
+        upgraded = False
         for light in lights:
             key = self._key(light)
             n = self._tiles(light)
@@ -145,9 +146,14 @@ class ShadowAtlas:
             if held == [(key, k, full) for k in range(n)]:
                 slots[light.id] = self._slot(light, tile, full)
             elif held == [(key, k, moving) for k in range(n)]:
-                # still since last frame: now worth the full resolution
-                slots[light.id] = self._render(light, tile, full)
-                self._content[tile : tile + n] = [(key, k, full) for k in range(n)]
+                # still since last frame: now worth the full resolution — one light a
+                # frame, so that lights stopping together do not make one slow frame
+                if upgraded:
+                    slots[light.id] = self._slot(light, tile, moving)
+                else:
+                    slots[light.id] = self._render(light, tile, full)
+                    self._content[tile : tile + n] = [(key, k, full) for k in range(n)]
+                    upgraded = True
             else:
                 slots[light.id] = self._render(light, tile, moving)
                 self._content[tile : tile + n] = [(key, k, moving) for k in range(n)]
