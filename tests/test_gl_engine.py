@@ -554,6 +554,35 @@ def test_illuminance_map_serves_still_lights_and_moving_ones_per_pixel(
         assert cached.stats.lights_cached == 1  # the changed spot went back to per pixel
 
 
+def test_lights_that_stop_together_settle_to_full_resolution_shadows_and_maps(
+    gl: GlContext, tmp_path: Path
+) -> None:
+    """After a move every light gets full-resolution shadow tiles (one light a frame) and its
+    illuminance map is rendered again with them: the settled frame is the frame of an engine
+    that renders every shadow tile at full resolution."""
+    from andon.engine.bench import moving_state
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    rig = bundle.scene.rig("hmd")
+    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    ref = ReferenceRelighter(bundle)
+    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    final = moving_state(demo_state(1.0), 3)
+    moved = GlEngine(bundle, context=gl)
+    still = GlEngine(bundle, GpuSettings(shadow_moving_resolution=0), context=gl)
+    with moved, still:
+        for k in (1, 2, 3):  # every light moves, then all stop at once
+            moved.relight(views, moving_state(demo_state(1.0), k))
+        for k in range(6):
+            a = moved.relight(views, final.model_copy(update={"version": 10 + k}))
+            b = still.relight(views, final.model_copy(update={"version": 10 + k}))
+        assert moved.stats.shadow_tiles_rendered == 0 and moved.stats.illum_map_renders == 0
+        for x, y in zip(a, b, strict=True):
+            assert np.array_equal(x, y)
+
+
 def test_illuminance_map_of_a_smooth_light_matches_per_pixel(
     gl: GlContext, make_bundle: BundleMaker
 ) -> None:

@@ -300,7 +300,13 @@ class GlEngine:
             count = prev[1] + 1 if prev is not None and prev[0] == key else 1
             still[light.id] = (key, count)
         self._still = still
-        chosen = [(i, k) for i, (k, c) in still.items() if c >= ILLUM_MAP_STILL_FRAMES]
+        # a map is kept while its light and the resolution of its shadow tiles stay the same
+        # (tiles of a light that just stopped may reach full resolution a frame later)
+        chosen = [
+            (i, (k, shadow_slots[i].resolution if i in shadow_slots else 0))
+            for i, (k, c) in still.items()
+            if c >= ILLUM_MAP_STILL_FRAMES
+        ]
         by_id = {x.id: x for x in lights}
         before = self.illum.renders
 
