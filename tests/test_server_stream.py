@@ -346,6 +346,43 @@ def test_latest_frame_wins_under_load(tmp_path: Path, tiny: Path) -> None:
     assert f'andon_frames_dropped_total{{reason="superseded"}} {len(dropped)}.0' in metrics
 
 
+def test_replies_leave_in_frame_order_when_an_encode_is_slow(
+    tmp_path: Path, tiny: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Encodes run side by side in the pool; a slow one must not let the next frame's reply
+    overtake it."""
+    import andon.server.sessions as sessions
+
+    real = sessions.encode_jpeg
+    calls = 0
+
+    def encode(image: np.ndarray, quality: int) -> bytes:
+        nonlocal calls
+        calls += 1
+        if calls == 1:  # the first frame's encode (one view) is slow
+            time.sleep(0.4)
+        return real(image, quality)
+
+    monkeypatch.setattr(sessions, "encode_jpeg", encode)
+    settings = settings_for(tmp_path, tiny)
+
+    async def go() -> list[int]:
+        ws, _ = await open_stream(running, hello(max_in_flight=2))
+        for s in range(2):
+            await ws.send(frame(s))
+        seqs = []
+        while len(seqs) < 2:
+            m = await recv(ws)
+            assert isinstance(m, p.Relit), m
+            seqs.append(m.seq)
+        await ws.close()
+        return seqs
+
+    with running_service(settings, renderer_factory=lambda b: FakeRenderer()) as running:
+        assert run(go()) == [0, 1]
+    assert calls == 2
+
+
 def test_a_client_that_stops_reading_does_not_delay_another(tmp_path: Path, tiny: Path) -> None:
     """A reads nothing while sending large frames: its replies pile up in the kernel's
     buffers, then in its own bounded outbox (turned into slow_client notices); B keeps

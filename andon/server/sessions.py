@@ -114,6 +114,7 @@ class StreamSession:
         self.scene_id = scene_id
         self.started = time.time()
         self.in_flight: dict[int, FrameJob] = {}
+        self._reply_tail: asyncio.Future[None] | None = None  # set when the last reply is out
         self.waiting: tuple[FrameJob, float] | None = None
         self.outbox = Outbox(settings.outbox_size, self._shrink)
         self._tasks: set[asyncio.Task[None]] = set()
@@ -242,11 +243,25 @@ class StreamSession:
             return
         self.metrics.frame_queue_depth.set(self.worker.queued_frames)
         self.in_flight[job.seq] = job
-        task = asyncio.create_task(self._finish(job, decode_ms), name=f"frame-{self.id}-{job.seq}")
+        # replies leave in the order the frames were submitted: each waits for the one before
+        # (encodes run side by side in the pool and may finish out of order)
+        previous, done = self._reply_tail, asyncio.get_running_loop().create_future()
+        self._reply_tail = done
+        task = asyncio.create_task(
+            self._finish(job, decode_ms, previous, done), name=f"frame-{self.id}-{job.seq}"
+        )
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
+        # a task cancelled before it ran never reaches its `finally`: release the next reply
+        task.add_done_callback(lambda _t: done.done() or done.set_result(None))
 
-    async def _finish(self, job: FrameJob, decode_ms: float) -> None:
+    async def _finish(
+        self,
+        job: FrameJob,
+        decode_ms: float,
+        previous: asyncio.Future[None] | None,
+        done: asyncio.Future[None],
+    ) -> None:
         try:
             try:
                 result: RenderResult = await asyncio.wrap_future(job.future)
@@ -296,8 +311,12 @@ class StreamSession:
                 dict(zip(names, jpegs, strict=True)),
                 result.state_version,
             )
+            if previous is not None:
+                await asyncio.shield(previous)
             self.send(relit, "relit", job.seq)
         finally:
+            if not done.done():
+                done.set_result(None)
             self.in_flight.pop(job.seq, None)
             self.metrics.frame_queue_depth.set(self.worker.queued_frames)
             if (
