@@ -84,6 +84,11 @@ class LastFrame:
     state_version: int
 
 
+def _release(done: asyncio.Future[None]) -> None:
+    if not done.done():
+        done.set_result(None)
+
+
 class StreamSession:
     """One stream client (see the module docstring)."""
 
@@ -253,7 +258,7 @@ class StreamSession:
         self._tasks.add(task)
         task.add_done_callback(self._tasks.discard)
         # a task cancelled before it ran never reaches its `finally`: release the next reply
-        task.add_done_callback(lambda _t: done.done() or done.set_result(None))
+        task.add_done_callback(lambda _t: _release(done))
 
     async def _finish(
         self,
@@ -315,8 +320,7 @@ class StreamSession:
                 await asyncio.shield(previous)
             self.send(relit, "relit", job.seq)
         finally:
-            if not done.done():
-                done.set_result(None)
+            _release(done)
             self.in_flight.pop(job.seq, None)
             self.metrics.frame_queue_depth.set(self.worker.queued_frames)
             if (
