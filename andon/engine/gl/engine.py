@@ -1,14 +1,17 @@
 """The real-time relighting pipeline on the GPU (DESIGN.md §1, real-time steps 4–9).
 
 Per frame, for all views side by side in one submission: upload the captured images,
-render the G-buffer (surface model, CG objects, exact emitter spheres), update the shadow
-tiles of lights that moved, run the relighting pass (ΔE per pixel, baked lightmaps, the
-illuminance–RGB conversion), blur the emitter layer into glare, read back 8-bit RGB.
+update the shadow tiles of lights that moved and the illuminance map of lights that stopped,
+then (the forward path, `forward.py`) a depth pre-pass and one shading pass that computes
+the relit codes where the surface model, CG objects and exact emitter spheres are
+rasterised — or (`GpuSettings(forward=False)`) a G-buffer pass and a full-screen relighting
+pass —, glare around the emitters, and read-back of 8-bit RGB.
 
 Only what the scene and state need runs: shader variants are compiled per set of features
-(lights, IES, shadows, tables, CG objects, baked lights, glare), the glare passes run only
-when an emitter is in view with strength > 0, shadow tiles only for lights that changed, and
-lights that provably change no pixel by half a code value are skipped (`culling.py`).
+(lights and each light slot's kind, IES, shadows, tables, CG objects, baked lights, glare),
+the glare passes run only when an emitter is in view with strength > 0, shadow tiles only
+for lights that changed, and lights that provably change no pixel by half a code value are
+skipped (`culling.py`).
 """
 
 from __future__ import annotations
