@@ -302,6 +302,12 @@ def ndc_to_pixel(ndc_xy: ArrayLike, intrinsics: Intrinsics) -> F64:
     )
 
 
+def box_corners(lo: ArrayLike, hi: ArrayLike) -> F64:
+    """(8, 3) float64 corners of the axis-aligned box [lo, hi]."""
+    a, b = np.asarray(lo, dtype=np.float64), np.asarray(hi, dtype=np.float64)
+    return np.array([[x, y, z] for x in (a[0], b[0]) for y in (a[1], b[1]) for z in (a[2], b[2])])
+
+
 def photometric_frame(axis: ArrayLike, roll_deg: float = 0.0) -> F64:
     """(3, 3) basis of a light whose photometric axis (θ = 0) is `axis`: columns are the
     world directions of ψ = 0 (x), ψ = 90° (y) and θ = 0 (z = axis).

@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from andon.engine.geometry import gl_projection
+from andon.engine.geometry import box_corners, gl_projection
 from andon.engine.lighting import Emitter, PointLight, SpotLight
 from andon.engine.reference import View
 
@@ -39,10 +39,7 @@ def depth_range(
     bbox: tuple[NDArray[np.float64], NDArray[np.float64]], views: Sequence[View]
 ) -> tuple[float, float]:
     """Near and far planes (m) that hold the whole scene `bbox` for every view."""
-    lo, hi = bbox
-    corners = np.array(
-        [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
-    )
+    corners = box_corners(*bbox)
     far = max(float(np.linalg.norm(corners - v.pose.position, axis=1).max()) for v in views)
     far = far * 1.05 + 1.0
     return max(far * 1e-6, 1e-4), far
@@ -124,10 +121,9 @@ def shell_rect(cam: Camera, slot_lights: Sequence[AnyLight]) -> Rect | None:
     for light in slot_lights:
         if not isinstance(light, Emitter):
             continue
+        centre = np.asarray(light.position, dtype=np.float64)
         r = light.shell_radius * 1.01
-        corners = np.array(
-            [[x, y, z] for x in (-r, r) for y in (-r, r) for z in (-r, r)]
-        ) + np.asarray(light.position, dtype=np.float64)
+        corners = box_corners(centre - r, centre + r)
         c = cam.view.pose.to_camera(corners)
         if (c[:, 2] <= 1e-9).any():
             if (c[:, 2] <= 0).all():

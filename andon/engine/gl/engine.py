@@ -409,9 +409,8 @@ class GlEngine:
         emitters = [x for x in lights if isinstance(x, Emitter)]
         shells = [x for x in state.lights if isinstance(x, Emitter) and x.enabled]
         cameras = frame_cameras(views, origin, self.gpu.anchor, self.gpu.bbox)
-        glare = state.glare.strength > 0 and any(
-            shell_rect(cam, shells) is not None for cam in cameras
-        )
+        footprints = [shell_rect(cam, shells) for cam in cameras]  # shells' pixels per view
+        glare = state.glare.strength > 0 and any(fp is not None for fp in footprints)
         stats.glare = glare
         t = self._targets_for(n * w, h, glare)
         self._last_target = t
@@ -470,7 +469,7 @@ class GlEngine:
             if glare:
                 sigma = sigma_pixels(state.glare.sigma, views[0].intrinsics)
                 self.forward.glare(
-                    programs, cameras, slot_lights, t, sigma, state.glare.strength, w, h
+                    programs, cameras, slot_lights, footprints, t, sigma, state.glare.strength, w, h
                 )
         else:
             self._render_gbuffer(cameras, slot_lights, t, w, h)

@@ -22,7 +22,6 @@ from andon.engine.gl.cameras import (
     draw_shells,
     geometry_uniforms,
     grow_rect,
-    shell_rect,
 )
 from andon.engine.gl.glare_pass import GlarePass
 from andon.engine.gl.scene_gpu import SceneGpu
@@ -195,6 +194,7 @@ class ForwardPath:
         programs: ForwardPrograms,
         cameras: Sequence[Camera],
         slot_lights: Sequence[AnyLight],
+        footprints: Sequence[Rect | None],
         targets: dict[str, Any],
         sigma_px: tuple[float, float],
         strength: float,
@@ -204,12 +204,12 @@ class ForwardPath:
         """Glare around the emitters only: the blur has a finite support, so outside each
         shell's screen rectangle grown by that support the glare is exactly zero and the
         8-bit frame already written stays. Inside, the relit codes and the glare layer
-        (shells only) are shaded again into float targets, blurred and composited."""
+        (shells only) are shaded again into float targets, blurred and composited.
+        `footprints`: each view's `shell_rect` (cameras.py), None where no shell is in view."""
         support, align = self.glare_pass.support(sigma_px, w, h)
         inner: list[Rect | None] = []
         outer: list[Rect | None] = []
-        for i, cam in enumerate(cameras):
-            fp = shell_rect(cam, slot_lights)
+        for i, fp in enumerate(footprints):
             inner.append(None if fp is None else grow_rect(fp, support, i * w, w, h, 1))
             outer.append(None if fp is None else grow_rect(fp, 2 * support, i * w, w, h, align))
         if all(r is None for r in inner):

@@ -101,29 +101,16 @@ class SceneGpu:
         rows = np.concatenate([_unindexed(g, layer, self.anchor) for g, layer in layers])
         # triangles grouped by (layer, table material) so the forward path can draw each
         # group with its own shader variant (table lookups only where a table model is)
-        table_mat = np.array(
-            [
-                any(
-                    isinstance(ch, TableResponse)
-                    for ch in (m.response.r, m.response.g, m.response.b)
-                )
-                for m in scene.materials
-            ]
-        )
+        table_channels: NDArray[np.bool_] = np.array(
+            [[isinstance(ch, TableResponse) for ch in m.response.channels] for m in scene.materials]
+        ).reshape(-1, 3)
+        table_mat: NDArray[np.bool_] = np.any(table_channels, axis=1)
+        all_table: NDArray[np.bool_] = np.all(table_channels, axis=1)
         self._table_materials = table_mat
         group = rows[::3, 8] * 2 + table_mat[rows[::3, 9].astype(int)]
         order = np.argsort(group, kind="stable")
         rows = rows.reshape(-1, 3, rows.shape[1])[order].reshape(-1, rows.shape[1])
         group = group[order]
-        all_table = np.array(
-            [
-                all(
-                    isinstance(ch, TableResponse)
-                    for ch in (m.response.r, m.response.g, m.response.b)
-                )
-                for m in scene.materials
-            ]
-        )
         self.draws: dict[tuple[int, bool], tuple[int, int]] = {}
         # groups of table materials whose every channel is a table need no closed forms
         self.only_tables: dict[tuple[int, bool], bool] = {}

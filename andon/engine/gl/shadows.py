@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from andon.engine.geometry import photometric_frame
+from andon.engine.geometry import box_corners, photometric_frame
 from andon.engine.gl.scene_gpu import GpuSettings, SceneGpu
 from andon.engine.gl.shaders import build_program
 from andon.engine.lighting import Emitter, PointLight, SpotLight
@@ -181,10 +181,7 @@ class ShadowAtlas:
         return ShadowSlot(first_tile, kind, far, 1.0, resolution)
 
     def _far(self, lp: NDArray[np.float64]) -> float:
-        lo, hi = self.gpu.bbox
-        corners = np.array(
-            [[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
-        )
+        corners = box_corners(*self.gpu.bbox)
         return float(np.linalg.norm(corners - lp, axis=1).max()) * 1.01 + 1e-6
 
     def _render(self, light: AnyLight, first_tile: int, resolution: int) -> ShadowSlot:

@@ -1,7 +1,7 @@
 // Forward shading of the surface model or the CG objects (LAYER 1 or 2): each fragment is
 // shaded where it is rasterised (shade.glsl), after a depth pre-pass has left only the
-// nearest surface to pass an equality depth test (depth.glsl computes the same invariant
-// clip position), so no hidden fragment is shaded and no G-buffer is written or read.
+// nearest surface to pass an equality depth test (both include surface_vertex.glsl), so no
+// hidden fragment is shaded and no G-buffer is written or read.
 // The material's curves come as flat varyings, looked up once per vertex. Draws are split
 // by material kind so table lookups exist only in the draw of the table materials
 // (HAS_TABLE): llvmpipe runs both sides of every branch, so only separate programs save.
@@ -10,15 +10,7 @@
 
 #if defined VERTEX_SHADER
 #include "response.glsl"
-in vec3 in_position;   // metres, relative to the scene anchor
-in vec3 in_normal;     // unit face normal, world axes
-in vec2 in_uv;         // lightmap uv (surface only)
-in vec3 in_ids;        // layer, material, object
-
-uniform mat4 u_clip_from_anchor;   // projection · view, anchor-relative positions in
-uniform vec3 u_anchor_to_origin;   // anchor − frame origin, metres
-
-invariant gl_Position;
+#include "surface_vertex.glsl"
 out vec3 v_position;
 flat out vec3 v_normal;
 out vec2 v_uv;
@@ -27,7 +19,7 @@ flat out vec4 v_curve_a[3];
 flat out vec4 v_curve_b[3];
 
 void main() {
-    gl_Position = u_clip_from_anchor * vec4(in_position, 1.0);
+    gl_Position = clip_position();
     v_position = in_position + u_anchor_to_origin;
     v_normal = in_normal;
     v_uv = in_uv;

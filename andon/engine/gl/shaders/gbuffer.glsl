@@ -3,22 +3,14 @@
 // the material index, the lightmap uv and the object index.
 
 #if defined VERTEX_SHADER
-in vec3 in_position;   // metres, relative to the scene anchor
-in vec3 in_normal;     // unit face normal, world axes
-in vec2 in_uv;         // lightmap uv (surface only)
-in vec3 in_ids;        // layer, material, object
-
-uniform mat4 u_clip_from_anchor;   // projection · view, anchor-relative positions in
-uniform vec3 u_anchor_to_origin;   // anchor − frame origin, metres
-
-invariant gl_Position;
+#include "surface_vertex.glsl"
 out vec3 v_position;
 flat out vec3 v_normal;
 out vec2 v_uv;
 flat out vec3 v_ids;
 
 void main() {
-    gl_Position = u_clip_from_anchor * vec4(in_position, 1.0);
+    gl_Position = clip_position();
     v_position = in_position + u_anchor_to_origin;
     v_normal = in_normal;
     v_uv = in_uv;
