@@ -9,6 +9,10 @@ from __future__ import annotations
 
 import argparse
 import json
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from andon.engine.bake.lightmap_bake import BakeSettings
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -61,17 +65,25 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print a JSON summary")
 
 
+def ambient_settings(args: argparse.Namespace) -> BakeSettings:
+    """The `--quality` preset with the given -ab/-ad/-as/-aa/-ar/-lw/-ds options in place
+    of its own (the options of `andon bake` and `andon truth`)."""
+    from andon.engine.bake.lightmap_bake import PRESETS
+
+    return PRESETS[args.quality].with_options(
+        ab=args.ab, ad=args.ad, as_=args.as_, aa=args.aa, ar=args.ar, lw=args.lw, ds=args.ds
+    )
+
+
 def run(args: argparse.Namespace) -> int:
     from andon.cli import CommandError
-    from andon.engine.bake.lightmap_bake import PRESETS, bake_scene
+    from andon.engine.bake.lightmap_bake import bake_scene
 
     if args.processes is not None and args.processes < 1:
         raise CommandError(f"--processes must be ≥ 1, got {args.processes}")
     if args.timeout <= 0:
         raise CommandError(f"--timeout must be > 0, got {args.timeout}")
-    settings = PRESETS[args.quality].with_options(
-        ab=args.ab, ad=args.ad, as_=args.as_, aa=args.aa, ar=args.ar, lw=args.lw, ds=args.ds
-    )
+    settings = ambient_settings(args)
     views = None
     if args.views:
         from andon.engine.bake.views import load_view_image

@@ -5,6 +5,14 @@ from __future__ import annotations
 import argparse
 import json
 import time
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    import numpy as np
+    from numpy.typing import NDArray
+
+    from andon.engine.geometry import Intrinsics, Pose
+    from andon.engine.scene import Scene
 
 
 def configure(parser: argparse.ArgumentParser) -> None:
@@ -19,41 +27,64 @@ def configure(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true")
 
 
-def run(args: argparse.Namespace) -> int:
+def camera_view(
+    scene: Scene, path_name: str | None, seconds: float, view: str | None, scale: float
+) -> tuple[Pose, Intrinsics]:
+    """Pose and intrinsics (scaled by `scale`) of the rig camera `view` (default: the first)
+    `seconds` along the camera path `path_name` (default: the first).
+
+    Raises CommandError when the scene has no camera path or the rig no such view.
+    """
+    from andon.cli import CommandError
+    from andon.engine.demo import path_pose, view_poses
+
+    if not scene.camera_paths:
+        raise CommandError("the scene has no camera path to render from")
+    path = scene.camera_path(path_name) if path_name else scene.camera_paths[0]
+    rig = scene.rig(path.rig)
+    names = [v.name for v in rig.views]
+    if view and view not in names:
+        raise CommandError(f"unknown view {view!r} of rig {rig.name!r} (known: {names})")
+    index = names.index(view) if view else 0
+    pose = view_poses(rig, path_pose(path, seconds))[index]
+    return pose, rig.views[index].intrinsics.to_intrinsics().scaled(scale)
+
+
+def read_capture(path: str, intr: Intrinsics) -> NDArray[np.uint8]:
+    """The captured image at `path` as (h, w, 3) RGB, checked to be `intr`'s size.
+
+    Raises CommandError when it is unreadable or of another size.
+    """
     import cv2
     import numpy as np
 
     from andon.cli import CommandError
+
+    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    if img is None:
+        raise CommandError(f"{path}: not a readable image")
+    if img.shape[:2] != (intr.height, intr.width):
+        raise CommandError(
+            f"{path}: expected {intr.width}x{intr.height}, got {img.shape[1]}x{img.shape[0]}"
+        )
+    return np.ascontiguousarray(img[..., ::-1], dtype=np.uint8)
+
+
+def run(args: argparse.Namespace) -> int:
+    import cv2
+
+    from andon.cli import CommandError
     from andon.engine.bundle import load_bundle
-    from andon.engine.demo import path_pose, view_poses
     from andon.engine.lighting import LightingState, load_lighting_state
     from andon.engine.reference import ReferenceRelighter, View
 
     bundle = load_bundle(args.scene)
-    scene = bundle.scene
-    if not scene.camera_paths:
-        raise CommandError("the scene has no camera path to render from")
-    path = scene.camera_path(args.path) if args.path else scene.camera_paths[0]
-    rig = scene.rig(path.rig)
-    names = [v.name for v in rig.views]
-    index = names.index(args.view) if args.view in names else 0
-    if args.view and args.view not in names:
-        raise CommandError(f"unknown view {args.view!r} of rig {rig.name!r} (known: {names})")
-    pose = view_poses(rig, path_pose(path, args.time))[index]
-    intr = rig.views[index].intrinsics.to_intrinsics().scaled(args.scale)
+    pose, intr = camera_view(bundle.scene, args.path, args.time, args.view, args.scale)
     state = load_lighting_state(args.state) if args.state else LightingState()
     ref = ReferenceRelighter(bundle)
     started = time.monotonic()
     if args.capture:
-        img = cv2.imread(args.capture, cv2.IMREAD_COLOR)
-        if img is None:
-            raise CommandError(f"{args.capture}: not a readable image")
-        if img.shape[:2] != (intr.height, intr.width):
-            raise CommandError(
-                f"{args.capture}: expected {intr.width}x{intr.height}, "
-                f"got {img.shape[1]}x{img.shape[0]}"
-            )
-        captured = np.ascontiguousarray(img[..., ::-1], dtype=np.uint8)
+        captured = read_capture(args.capture, intr)
     else:
         captured = ref.capture(intr, pose)
     result = ref.relight_view(View(captured, intr, pose), state)

@@ -45,45 +45,20 @@ def configure(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    import cv2
-    import numpy as np
-
     from andon.cli import CommandError
-    from andon.engine.bake.lightmap_bake import PRESETS
+    from andon.commands.bake import ambient_settings
+    from andon.commands.render import camera_view, read_capture
     from andon.engine.bake.truth import render_truth, write_truth
     from andon.engine.bundle import load_bundle
-    from andon.engine.demo import path_pose, view_poses
     from andon.engine.lighting import LightingState, load_lighting_state
 
     if not 0.01 <= args.scale <= 1.0:
         raise CommandError(f"--scale must lie in [0.01, 1], got {args.scale}")
     bundle = load_bundle(args.scene)
-    scene = bundle.scene
-    if not scene.camera_paths:
-        raise CommandError("the scene has no camera path to render from")
-    path = scene.camera_path(args.path) if args.path else scene.camera_paths[0]
-    rig = scene.rig(path.rig)
-    names = [v.name for v in rig.views]
-    if args.view and args.view not in names:
-        raise CommandError(f"unknown view {args.view!r} of rig {rig.name!r} (known: {names})")
-    index = names.index(args.view) if args.view else 0
-    pose = view_poses(rig, path_pose(path, args.time))[index]
-    intr = rig.views[index].intrinsics.to_intrinsics().scaled(args.scale)
+    pose, intr = camera_view(bundle.scene, args.path, args.time, args.view, args.scale)
     state = load_lighting_state(args.state) if args.state else LightingState()
-    capture = None
-    if args.capture:
-        img = cv2.imread(args.capture, cv2.IMREAD_COLOR)
-        if img is None:
-            raise CommandError(f"{args.capture}: not a readable image")
-        if img.shape[:2] != (intr.height, intr.width):
-            raise CommandError(
-                f"{args.capture}: expected {intr.width}x{intr.height}, "
-                f"got {img.shape[1]}x{img.shape[0]}"
-            )
-        capture = np.ascontiguousarray(img[..., ::-1], dtype=np.uint8)
-    settings = PRESETS[args.quality].with_options(
-        ab=args.ab, ad=args.ad, as_=args.as_, aa=args.aa, ar=args.ar, lw=args.lw, ds=args.ds
-    )
+    capture = read_capture(args.capture, intr) if args.capture else None
+    settings = ambient_settings(args)
     out = Path(args.out)
     result = render_truth(
         bundle,

@@ -78,6 +78,55 @@ def _join(
     )
 
 
+def surface_layer(
+    scene: Scene, root: Path, report: list[str]
+) -> tuple[Geometry, NDArray[np.bool_]]:
+    """The scene's surface model joined in file order (no uv), and the (m_file,) mask of the
+    faces kept over its files' faces (the uv file's layout); appends the meshes' load notes
+    to `report`.
+
+    Raises InputError for an unparsable mesh or a mesh part with no material.
+    """
+    mat_index = {m.id: i for i, m in enumerate(scene.materials)}
+    parts = []
+    kept = []
+    for i, part in enumerate(scene.surface):
+        mesh = load_mesh(root / part.mesh, part.mesh)
+        report.extend(mesh.report)
+        kept.append(mesh.kept)
+        per_part = []
+        for name in mesh.part_names:
+            mid = part.materials.get(name, part.material)
+            if mid is None:
+                raise InputError(
+                    f"mesh part {name!r} has no material: add it to `materials` or set `material`",
+                    f"surface[{i}] ({part.mesh})",
+                )
+            per_part.append(mat_index[mid])
+        face_mat = np.asarray(per_part, dtype=np.int64)[mesh.face_part]
+        parts.append((mesh, mesh.vertices, face_mat, i))
+    return _join(parts), np.concatenate(kept)
+
+
+def cg_layer(scene: Scene, root: Path, report: list[str]) -> Geometry | None:
+    """The scene's CG objects placed in the world and joined (face_object = index into
+    `cg_objects`), or None without any; appends the meshes' load notes to `report`.
+
+    Raises InputError for an unparsable mesh.
+    """
+    if not scene.cg_objects:
+        return None
+    mat_index = {m.id: i for i, m in enumerate(scene.materials)}
+    parts = []
+    for i, obj in enumerate(scene.cg_objects):
+        mesh = load_mesh(root / obj.mesh, obj.mesh)
+        report.extend(mesh.report)
+        world = apply_placement(mesh.vertices, obj.placement)
+        face_mat = np.full(len(mesh.faces), mat_index[obj.material], dtype=np.int64)
+        parts.append((mesh, world, face_mat, i))
+    return _join(parts)
+
+
 def _load_array(path: Path, where: str) -> NDArray[np.float64]:
     if not path.is_file():
         raise InputError("file not found", where)
@@ -151,30 +200,10 @@ def load_bundle(path: str | Path) -> SceneBundle:
     scene = load_scene(scene_path)
     root = scene_path.parent
     report: list[str] = []
-    mat_index = {m.id: i for i, m in enumerate(scene.materials)}
-
-    surface_parts = []
-    kept_masks = []
-    for i, part in enumerate(scene.surface):
-        mesh = load_mesh(root / part.mesh, part.mesh)
-        report.extend(mesh.report)
-        kept_masks.append(mesh.kept)
-        per_part = []
-        for name in mesh.part_names:
-            mid = part.materials.get(name, part.material)
-            if mid is None:
-                raise InputError(
-                    f"mesh part {name!r} has no material: add it to `materials` or set `material`",
-                    f"surface[{i}] ({part.mesh})",
-                )
-            per_part.append(mat_index[mid])
-        face_mat = np.asarray(per_part, dtype=np.int64)[mesh.face_part]
-        surface_parts.append((mesh, mesh.vertices, face_mat, i))
-    surface = _join(surface_parts)
+    surface, kept = surface_layer(scene, root, report)
 
     if scene.lightmap_uv is not None:
         uv = _load_array(root / scene.lightmap_uv, scene.lightmap_uv)
-        kept = np.concatenate(kept_masks)
         if uv.shape != (len(kept), 3, 2):
             raise InputError(
                 f"expected ({len(kept)}, 3, 2) uv per surface triangle corner, got {uv.shape}",
@@ -189,16 +218,7 @@ def load_bundle(path: str | Path) -> SceneBundle:
             uv[kept],
         )
 
-    cg = None
-    if scene.cg_objects:
-        cg_parts = []
-        for i, obj in enumerate(scene.cg_objects):
-            mesh = load_mesh(root / obj.mesh, obj.mesh)
-            report.extend(mesh.report)
-            world = apply_placement(mesh.vertices, obj.placement)
-            face_mat = np.full(len(mesh.faces), mat_index[obj.material], dtype=np.int64)
-            cg_parts.append((mesh, world, face_mat, i))
-        cg = _join(cg_parts)
+    cg = cg_layer(scene, root, report)
 
     lightmaps: dict[str, list[tuple[float, NDArray[np.float64]]]] = {}
     for baked in scene.baked_lights:

@@ -145,13 +145,14 @@ def sphere_closed_form(
     from andon.engine.lightmap import atlas_uv
     from andon.engine.scene import load_scene
 
-    geo = load_geometry(load_scene(scene), bundle_root)
+    parsed = load_scene(scene)
+    geo = load_geometry(parsed, bundle_root)
     uv = atlas_uv(geo.surface.vertices, geo.surface.faces, resolution)
     samples = texel_samples(geo.surface, uv, resolution, resolution)
     w = RadianceWriter(work / "sphere" / "radiance")
     luminance = 5000.0  # cd/m²
     rgb = luminance / RADIANCE_EFFICACY
-    mats = w.materials(load_scene(scene).materials)
+    mats = w.materials(parsed.materials)
     surf = w.triangles(
         "surface",
         geo.surface.vertices,

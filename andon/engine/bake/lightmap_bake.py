@@ -64,10 +64,10 @@ from andon.engine.bake.radiance import (
     stream_radiance,
     triangle_areas,
 )
-from andon.engine.bundle import Geometry, SceneBundle, apply_placement
+from andon.engine.bundle import Geometry, SceneBundle, apply_placement, cg_layer, surface_layer
 from andon.engine.errors import InputError
 from andon.engine.lightmap import Texels, atlas_uv, dilate, rasterize_texels
-from andon.engine.meshes import TriangleMesh, load_mesh
+from andon.engine.meshes import load_mesh
 from andon.engine.scene import AreaLight, BakedLight, CgObject, Scene, load_scene, parse_scene
 
 if TYPE_CHECKING:
@@ -223,56 +223,11 @@ class BakeGeometry:
         return float(np.ptp(self.surface.vertices, axis=0).max())
 
 
-def _geometry(parts: list[tuple[TriangleMesh, F64, NDArray[np.int64], int]]) -> Geometry:
-    verts, faces, mats, objs, normals = [], [], [], [], []
-    offset = 0
-    for mesh, world, face_mat, obj in parts:
-        placed = TriangleMesh(world, mesh.faces, mesh.face_part, mesh.part_names, mesh.kept)
-        verts.append(world)
-        faces.append(mesh.faces + offset)
-        mats.append(face_mat)
-        objs.append(np.full(len(mesh.faces), obj, dtype=np.int64))
-        normals.append(placed.vertex_normals())
-        offset += len(world)
-    return Geometry(
-        np.concatenate(verts),
-        np.concatenate(faces),
-        np.concatenate(mats),
-        np.concatenate(objs),
-        np.concatenate(normals),
-    )
-
-
 def load_geometry(scene: Scene, root: Path) -> BakeGeometry:
     """The scene's meshes as `load_bundle` joins them, without needing its lightmaps or uv
     atlas to exist (a first bake makes them)."""
-    mat_index = {m.id: i for i, m in enumerate(scene.materials)}
-    parts = []
-    kept = []
-    for i, part in enumerate(scene.surface):
-        mesh = load_mesh(root / part.mesh, part.mesh)
-        kept.append(mesh.kept)
-        per_part = []
-        for name in mesh.part_names:
-            mid = part.materials.get(name, part.material)
-            if mid is None:
-                raise InputError(
-                    f"mesh part {name!r} has no material: add it to `materials` or set `material`",
-                    f"surface[{i}] ({part.mesh})",
-                )
-            per_part.append(mat_index[mid])
-        face_mat = np.asarray(per_part, dtype=np.int64)[mesh.face_part]
-        parts.append((mesh, mesh.vertices, face_mat, i))
-    cg = None
-    if scene.cg_objects:
-        cg_parts = []
-        for i, obj in enumerate(scene.cg_objects):
-            mesh = load_mesh(root / obj.mesh, obj.mesh)
-            world = apply_placement(mesh.vertices, obj.placement)
-            face_mat = np.full(len(mesh.faces), mat_index[obj.material], dtype=np.int64)
-            cg_parts.append((mesh, world, face_mat, i))
-        cg = _geometry(cg_parts)
-    return BakeGeometry(_geometry(parts), np.concatenate(kept), cg, scene.cg_objects)
+    surface, kept = surface_layer(scene, root, [])
+    return BakeGeometry(surface, kept, cg_layer(scene, root, []), scene.cg_objects)
 
 
 @dataclass(frozen=True)
@@ -434,6 +389,40 @@ def rtrace_command(
     else:
         lines.append(f"# lux = 179 × {stem}.direct, per channel")
     return lines
+
+
+def scripted_irradiance(
+    writer: RadianceWriter,
+    octree: str,
+    points_file: str,
+    count: int,
+    settings: BakeSettings,
+    *,
+    output: str,
+    processes: int,
+    timeout: float,
+    label: str,
+    progress: bool | None,
+) -> F64:
+    """`rtrace_irradiance` in `writer`'s folder, its shell lines added to `writer.commands`
+    first and its warnings to `writer.warnings`, under a progress bar `label` (`progress`
+    as `Progress`'s `enabled`)."""
+    from andon.progress import Progress
+
+    writer.commands.extend(rtrace_command(settings, processes, octree, points_file, output))
+    with Progress(label, 1.0, enabled=progress) as bar:
+        return rtrace_irradiance(
+            writer.folder,
+            octree,
+            points_file,
+            count,
+            settings,
+            output=output,
+            processes=processes,
+            timeout=timeout,
+            on_progress=bar.update,
+            warnings=writer.warnings,
+        )
 
 
 def save_lightmap(path: Path, lightmap: F64, dtype: Dtype = "auto") -> str:
@@ -862,32 +851,24 @@ class _Bake:
         key: str,
         views: Sequence[ViewImage] | None,
     ) -> JobResult:
-        from andon.progress import Progress
-
         started = time.monotonic()
         samples, points = self.samples(width, height)
         uncovered = 0
         source = "rtrace"
         if views is None:
             octree = self.prepare(job)
-            out = f"{job.name}.irr"
-            self.writer.commands.extend(
-                rtrace_command(self.settings, self.processes, octree, points, out)
+            values = scripted_irradiance(
+                self.writer,
+                octree,
+                points,
+                samples.count,
+                self.settings,
+                output=f"{job.name}.irr",
+                processes=self.processes,
+                timeout=self.timeout,
+                label=f"bake {job.name}",
+                progress=self.progress,
             )
-            label = f"bake {job.name}"
-            with Progress(label, 1.0, enabled=self.progress) as bar:
-                values = rtrace_irradiance(
-                    self.writer.folder,
-                    octree,
-                    points,
-                    samples.count,
-                    self.settings,
-                    output=out,
-                    processes=self.processes,
-                    timeout=self.timeout,
-                    on_progress=bar.update,
-                    warnings=self.writer.warnings,
-                )
             lightmap = samples.lightmap(values)
         else:
             from andon.engine.bake.views import project_views

@@ -54,8 +54,7 @@ from andon.engine.bake.lightmap_bake import (
     BakeSettings,
     default_processes,
     grey_lux,
-    rtrace_command,
-    rtrace_irradiance,
+    scripted_irradiance,
     write_points,
 )
 from andon.engine.bake.radiance import (
@@ -282,8 +281,6 @@ class _Truth:
 
     def irradiance(self, octree: str, name: str, points: F64, normals: F64) -> F64:
         """lux (k, 3) at world points with normals (lifted along them)."""
-        from andon.progress import Progress
-
         k = len(points)
         if k == 0:
             return np.zeros((0, 3))
@@ -291,21 +288,18 @@ class _Truth:
         write_points(
             self.writer.folder / pts, self.writer.local(points + self.lift * normals), normals
         )
-        out = f"{name}.irr"
-        self.writer.commands.extend(rtrace_command(self.settings, self.processes, octree, pts, out))
-        with Progress(f"truth {name}", 1.0, enabled=self.progress) as bar:
-            return rtrace_irradiance(
-                self.writer.folder,
-                octree,
-                pts,
-                k,
-                self.settings,
-                output=out,
-                processes=self.processes,
-                timeout=self.timeout,
-                on_progress=bar.update,
-                warnings=self.writer.warnings,
-            )
+        return scripted_irradiance(
+            self.writer,
+            octree,
+            pts,
+            k,
+            self.settings,
+            output=f"{name}.irr",
+            processes=self.processes,
+            timeout=self.timeout,
+            label=f"truth {name}",
+            progress=self.progress,
+        )
 
 
 def render_truth(
