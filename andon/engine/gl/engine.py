@@ -22,6 +22,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 from numpy.typing import NDArray
 
@@ -87,6 +88,19 @@ def _slot_defines(
         "SLOT_SHADOWS": ", ".join(shadows),
         "SLOT_IES": ", ".join(ies),
     }
+
+
+def _upload(texture: Any, views: Sequence[View]) -> None:
+    """Write the views' RGB images side by side into the RGBA `texture`."""
+    side = np.concatenate([v.image for v in views], axis=1)
+    texture.write(cv2.cvtColor(side, cv2.COLOR_RGB2RGBA).tobytes())
+
+
+def _read_back(fbo: Any, n: int, w: int, h: int) -> list[NDArray[np.uint8]]:
+    """The (h, w, 3) RGB images of `n` views side by side in `fbo` (8-bit RGBA)."""
+    raw = fbo.read(components=4, dtype="f1")
+    image = np.frombuffer(raw, dtype=np.uint8).reshape(h, n * w, 4)
+    return [cv2.cvtColor(image[:, i * w : (i + 1) * w], cv2.COLOR_RGBA2RGB) for i in range(n)]
 
 
 @dataclass
@@ -194,7 +208,8 @@ class GlEngine:
             ctx = self.ctx
             size = (width, height)
             t: dict[str, Any] = {}
-            t["captured"] = ctx.texture(size, 3, dtype="f1")
+            # RGBA: llvmpipe uploads and reads back four 8-bit channels ~6× faster than three
+            t["captured"] = ctx.texture(size, 4, dtype="f1")
             t["captured"].filter = (ctx.NEAREST, ctx.NEAREST)
             t["g"] = [ctx.texture(size, 4, dtype="f4") for _ in range(3)]
             for g in t["g"]:
@@ -203,18 +218,22 @@ class GlEngine:
             t["gfbo"] = ctx.framebuffer(t["g"], t["depth"])
             t["final"] = ctx.renderbuffer(size, 4, dtype="f1")
             forward = self.settings.forward
-            t["final_fbo"] = ctx.framebuffer([t["final"]], t["depth"] if forward else None)
+            t["depth_fbo"] = ctx.framebuffer(depth_attachment=t["depth"])
             if glare:
                 dtype = "f2" if self.settings.half_float else "f4"
                 t["relit"] = ctx.texture(size, 4, dtype=dtype)
                 t["layer"] = ctx.texture(size, 4, dtype=dtype)
                 for x in (t["relit"], t["layer"]):
                     x.filter = (ctx.NEAREST, ctx.NEAREST)
+                # the composite writes the 8-bit frame while it reads `relit`: its own fbo
+                t["composite_fbo"] = ctx.framebuffer([t["final"]])
                 if forward:
-                    t["relit_fbo"] = ctx.framebuffer([t["relit"]], t["depth"])
                     t["layer_fbo"] = ctx.framebuffer([t["layer"]], t["depth"])
                 else:
                     t["relit_fbo"] = ctx.framebuffer([t["relit"], t["layer"]])
+            # a forward glare frame writes the unclipped codes beside the 8-bit ones
+            colour = [t["final"], t["relit"]] if glare and forward else [t["final"]]
+            t["final_fbo"] = ctx.framebuffer(colour, t["depth"] if forward else None)
             self._targets[key] = t
         return self._targets[key]
 
@@ -357,9 +376,7 @@ class GlEngine:
         self.gl.check_thread()
         (w, h), n = (views[0].intrinsics.width, views[0].intrinsics.height), len(views)
         t = self._targets_for(n * w, h, False)
-        t["captured"].write(
-            np.ascontiguousarray(np.concatenate([v.image for v in views], 1)).tobytes()
-        )
+        _upload(t["captured"], views)
         if "copy" not in self._relight_named:
             prog = build_program(self.ctx, "copy.glsl")
             self._relight_named["copy"] = (prog, self.ctx.vertex_array(prog, []))
@@ -370,9 +387,7 @@ class GlEngine:
         t["final_fbo"].viewport = (0, 0, n * w, h)
         self.ctx.disable(self.ctx.DEPTH_TEST)
         vao.render(vertices=3)
-        raw = t["final_fbo"].read(components=3, dtype="f1")
-        image = np.frombuffer(raw, dtype=np.uint8).reshape(h, n * w, 3)
-        return [np.ascontiguousarray(image[:, i * w : (i + 1) * w]) for i in range(n)]
+        return _read_back(t["final_fbo"], n, w, h)
 
     def gbuffer(self) -> list[NDArray[np.float32]]:
         """The last frame's G-buffer as (h, n·w, 4) float32 arrays: position (relative to the
@@ -416,8 +431,7 @@ class GlEngine:
         self._last_target = t
 
         t0 = time.perf_counter()
-        captured = np.concatenate([v.image for v in views], axis=1)
-        t["captured"].write(np.ascontiguousarray(captured).tobytes())
+        _upload(t["captured"], views)
         self.gpu.update_baked(state.time)
         t1 = self._sync()
 
@@ -455,7 +469,7 @@ class GlEngine:
         self._last_frame = (cameras, slot_lights, w, h)
         if self.settings.forward:
             programs = self.forward.programs(defines)
-            self.forward.depth_prepass(cameras, t["final_fbo"], w, h)
+            self.forward.depth_prepass(cameras, t["depth_fbo"], w, h)
             t3 = self._sync()
             uniforms = self._frame_uniforms(
                 t, state, slot_lights, lights, origin, shadow_slots, cached
@@ -490,12 +504,10 @@ class GlEngine:
             if glare:
                 sx, sy = sigma_pixels(state.glare.sigma, views[0].intrinsics)
                 self.glare.run(
-                    t["relit"], t["layer"], w, (sx, sy), state.glare.strength, t["final_fbo"]
+                    t["relit"], t["layer"], w, (sx, sy), state.glare.strength, t["composite_fbo"]
                 )
         t5 = self._sync()
-        raw = t["final_fbo"].read(components=3, dtype="f1")
-        image = np.frombuffer(raw, dtype=np.uint8).reshape(h, n * w, 3)
-        out = [np.ascontiguousarray(image[:, i * w : (i + 1) * w]) for i in range(n)]
+        out = _read_back(t["final_fbo"], n, w, h)
         t6 = time.perf_counter()
         self.gl.collect()
         stats.upload_ms = (t1 - t0) * 1e3
@@ -618,6 +630,8 @@ class GlEngine:
         for tgt in self._targets.values():
             for name in (  # framebuffers before what they hold
                 "final_fbo",
+                "depth_fbo",
+                "composite_fbo",
                 "layer_fbo",
                 "relit_fbo",
                 "gfbo",

@@ -92,6 +92,8 @@ class ForwardPath:
     def programs(self, defines: dict[str, Any]) -> ForwardPrograms:
         """The programs for a frame with the relight `defines` (engine.py)."""
         base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
+        # a glare frame writes the unclipped codes beside the 8-bit ones, for the composite
+        base["RELIT_OUT"] = bool(defines.get("GLARE"))
         groups: list[Draw] = []
         reversed_groups: list[Draw] = []
         n = self.gpu.n_vertices
@@ -110,15 +112,15 @@ class ForwardPath:
                 "HAS_TABLE": self.gpu.is_table_material(self.default_material),
                 "N_TABLE_ROWS": base["N_TABLE_ROWS"],
                 "LUT_SIZE": base["LUT_SIZE"],
+                "RELIT_OUT": base["RELIT_OUT"],
             },
         )[:2]
         return ForwardPrograms(groups, reversed_groups, shell, background)
 
     def depth_prepass(self, cameras: Sequence[Camera], fbo: Any, w: int, h: int) -> None:
-        """Depth of the nearest surface or CG object per pixel of `fbo`, nothing else
+        """Depth of the nearest surface or CG object per pixel of the depth-only `fbo`
         (shells write their own depth in the first shading pass: they are small)."""
         ctx = self.ctx
-        fbo.color_mask = (False, False, False, False)
         fbo.depth_mask = True
         fbo.use()
         fbo.viewport = (0, 0, len(cameras) * w, h)
@@ -131,7 +133,6 @@ class ForwardPath:
             fbo.viewport = (i * w, 0, w, h)
             geometry_uniforms(prog, cam)
             vao.render()
-        fbo.color_mask = (True, True, True, True)
 
     def shade(
         self,
@@ -146,7 +147,8 @@ class ForwardPath:
         shells_only: bool = False,
         first_pass: bool = False,
     ) -> None:
-        """Shade every visible pixel into `fbo` (8-bit, or unclipped codes with `codes`),
+        """Shade every visible pixel into `fbo` (8-bit, or unclipped codes with `codes`;
+        programs with RELIT_OUT also write unclipped codes to a second attachment),
         only inside each view's `rects` entry (x, y, w, h in the side-by-side frame) when
         given, only the shells with `shells_only`. The depth pre-pass must have run, and
         the `first_pass` after it adds the shells' depth."""
@@ -203,8 +205,9 @@ class ForwardPath:
     ) -> None:
         """Glare around the emitters only: the blur has a finite support, so outside each
         shell's screen rectangle grown by that support the glare is exactly zero and the
-        8-bit frame already written stays. Inside, the relit codes and the glare layer
-        (shells only) are shaded again into float targets, blurred and composited.
+        8-bit frame already written stays. Inside, the glare layer (shells only) is shaded
+        again into a float target, blurred and added to the unclipped codes that the first
+        pass wrote beside the 8-bit ones (`targets["relit"]`).
         `footprints`: each view's `shell_rect` (cameras.py), None where no shell is in view."""
         support, align = self.glare_pass.support(sigma_px, w, h)
         inner: list[Rect | None] = []
@@ -224,7 +227,6 @@ class ForwardPath:
         self.shade(
             programs, cameras, slot_lights, layer_fbo, w, h, outer, codes=True, shells_only=True
         )
-        self.shade(programs, cameras, slot_lights, targets["relit_fbo"], w, h, inner, codes=True)
         self.ctx.disable(self.ctx.DEPTH_TEST)
         self.glare_pass.run(
             targets["relit"],
@@ -232,7 +234,7 @@ class ForwardPath:
             w,
             sigma_px,
             strength,
-            targets["final_fbo"],
+            targets["composite_fbo"],
             regions=[(a, b) for a, b in zip(inner, outer, strict=True) if a and b],
         )
 

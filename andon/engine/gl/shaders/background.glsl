@@ -14,12 +14,18 @@ uniform float u_inv_exposure;
 uniform vec3 u_tone;
 uniform int u_default_material;
 uniform float u_output_scale;   // 1/255 into an 8-bit target, 1 into a float one
-out vec4 o_color;
+layout(location = 0) out vec4 o_color;
+#if defined RELIT_OUT
+layout(location = 1) out vec4 o_relit;  // unclipped codes, for the glare's composite
+#endif
 
 void main() {
     vec3 captured = texelFetch(u_captured, ivec2(gl_FragCoord.xy), 0).rgb * 255.0;
     Curves m = material_curves(u_default_material);
     vec3 relit = forward3(m, u_tone * (inverse3(m, captured) * u_inv_exposure));
     o_color = vec4(relit * u_output_scale, 1.0);
+#if defined RELIT_OUT
+    o_relit = vec4(relit, 1.0);
+#endif
 }
 #endif

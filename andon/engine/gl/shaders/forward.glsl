@@ -43,7 +43,10 @@ uniform sampler2D u_captured;   // both eyes' captured RGB, side by side
 uniform float u_inv_exposure;   // 1 / this view's exposure
 uniform float u_output_scale;
 
-out vec4 o_color;
+layout(location = 0) out vec4 o_color;
+#if defined RELIT_OUT
+layout(location = 1) out vec4 o_relit;  // unclipped codes, for the glare's composite
+#endif
 
 void main() {
     vec3 captured = vec3(0.0);
@@ -55,5 +58,8 @@ void main() {
     m.b = v_curve_b;
     vec3 relit = shade(m, LAYER, captured, u_inv_exposure, v_position, v_normal, v_uv, v_object);
     o_color = vec4(relit * u_output_scale, 1.0);
+#if defined RELIT_OUT
+    o_relit = vec4(relit, 1.0);
+#endif
 }
 #endif

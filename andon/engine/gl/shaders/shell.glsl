@@ -30,7 +30,10 @@ uniform float u_slot;         // the emitter's light slot
 #define LAYER 3
 #include "shade.glsl"
 uniform float u_output_scale;
-out vec4 o_color;
+layout(location = 0) out vec4 o_color;
+#if defined RELIT_OUT
+layout(location = 1) out vec4 o_relit;
+#endif
 #else
 layout(location = 0) out vec4 g_position;
 layout(location = 1) out vec4 g_normal;
@@ -55,6 +58,9 @@ void main() {
     vec3 relit = shade(material_curves(int(u_material + 0.5)), 3, vec3(0.0), 1.0, p,
                        normalize(p - u_sphere.xyz), vec2(0.0), int(u_slot + 0.5));
     o_color = vec4(relit * u_output_scale, 1.0);
+#if defined RELIT_OUT
+    o_relit = vec4(relit, 1.0);
+#endif
 #else
     g_position = vec4(p, 3.0);
     g_normal = vec4(normalize(p - u_sphere.xyz), u_material);
