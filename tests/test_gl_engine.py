@@ -253,6 +253,40 @@ def test_ies_light_and_baked_lightmap_agree(
     assert_agrees(run_both(gl, scene, state))
 
 
+def test_still_baked_lightmaps_fold_into_the_illuminance_map(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """Once its gains are still, a baked light is read from the illuminance map's sum
+    (resampled at its texels) instead of its own lightmap: the frames agree with the
+    reference either way, and a gain that changes is sampled directly that same frame."""
+    v, f = plane(4.0)
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
+    scene = make_bundle(
+        {"floor.ply": (v, f)},
+        lightmap_uv="uv.npy",
+        baked_lights=[{"id": "lamp", "lightmap": "lamp.npy"}],
+    )
+    np.save(scene.parent / "uv.npy", uv)
+    yy, xx = np.mgrid[0:16, 0:16]
+    # a bright spot on a smooth ramp: a curvature the resampling must keep
+    lm = np.stack([xx * 3.0, yy * 2.0, 40.0 * np.exp(-((xx - 7) ** 2 + (yy - 9) ** 2) / 6.0)], -1)
+    np.save(scene.parent / "lamp.npy", lm.astype(np.float32))
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    view = View(np.full((INTR.height, INTR.width, 3), 90, np.uint8), INTR, DOWN)
+    state = LightingState(baked={"lamp": BakedLightState(scale=0.8, color=(1.0, 0.5, 0.9))})
+    dimmed = state.model_copy(
+        update={"baked": {"lamp": BakedLightState(scale=0.3, color=(1.0, 0.5, 0.9))}}
+    )
+    with GlEngine(bundle, GpuSettings(illum_map_resolution=256), context=gl) as engine:
+        folded = []
+        for k, s in enumerate((state, state, state, dimmed, dimmed)):
+            out = engine.relight([view], s.model_copy(update={"version": k}))[0]
+            folded.append(engine.stats.baked_folded)
+            assert_agrees([(out, compare(out, ref.relight([view], s)[0], view, s, ref), view)])
+    assert folded == [False, True, True, False, True]
+
+
 def test_shadows_agree_away_from_shadow_edges(gl: GlContext, make_bundle: BundleMaker) -> None:
     scene = make_bundle(
         {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}

@@ -117,6 +117,7 @@ class FrameStats:
     lights_culled: int = 0
     lights_cached: int = 0
     illum_map_renders: int = 0
+    baked_folded: bool = False  # the baked lightmaps are in the illuminance map's sum
     shadow_tiles_rendered: int = 0
     glare: bool = False
     variant: dict[str, Any] = field(default_factory=dict)
@@ -188,6 +189,7 @@ class GlEngine:
         if self.settings.illum_map and bundle.surface.uv is not None:
             self.illum = IlluminanceMap(self.ctx, self.gpu, self.settings.illum_map_resolution)
         self._still: dict[str, tuple[Any, int]] = {}
+        self._baked_still: tuple[Any, int] = (None, 0)
         self.stats = FrameStats()
         self._closed = False
 
@@ -308,11 +310,46 @@ class GlEngine:
     def _light_key(light: AnyLight) -> tuple[Any, ...]:
         return tuple(light.model_dump(exclude={"enabled"}).items())
 
+    def _baked_gains(self, state: LightingState) -> NDArray[np.float32]:
+        """(n_baked, 3) live scale · colour of each baked light."""
+        gains = np.ones((len(self.gpu.baked_ids), 3), dtype=np.float32)
+        for b, bid in enumerate(self.gpu.baked_ids):
+            live = state.baked.get(bid)
+            if live is not None:
+                gains[b] = np.asarray(live.color) * live.scale
+        return gains
+
+    def _folded_baked(self, state: LightingState) -> tuple[Any, Any] | None:
+        """The baked term for the illuminance map's sum — (key, maps) — once the gains and
+        the keyframe time have been the same for ILLUM_MAP_STILL_FRAMES frames; None while
+        they change (the shading pass then samples the lightmaps itself)."""
+        if self.illum is None or not self.gpu.baked_ids:
+            return None
+        gains = self._baked_gains(state)
+        key = (float(state.time), gains.tobytes())
+        count = self._baked_still[1] + 1 if self._baked_still[0] == key else 1
+        self._baked_still = (key, count)
+        if count < ILLUM_MAP_STILL_FRAMES:
+            return None
+
+        def maps() -> NDArray[np.float64]:
+            total = np.zeros_like(self.bundle.lightmap(self.gpu.baked_ids[0], state.time))
+            for b, bid in enumerate(self.gpu.baked_ids):
+                total += self.bundle.lightmap(bid, state.time) * gains[b].astype(np.float64)
+            return total
+
+        return key, maps
+
     def _cached_lights(
-        self, lights: list[AnyLight], shadow_slots: dict[str, Any], stats: FrameStats
+        self,
+        lights: list[AnyLight],
+        shadow_slots: dict[str, Any],
+        stats: FrameStats,
+        baked: tuple[Any, Any] | None,
     ) -> set[str]:
         """Ids of the lights served from the illuminance map this frame (the rule is in
-        illum_map.py), after bringing the map up to date."""
+        illum_map.py), after bringing the map up to date (with the `baked` term folded
+        in, when given)."""
         if self.illum is None:
             return set()
         still: dict[str, tuple[Any, int]] = {}
@@ -360,7 +397,7 @@ class GlEngine:
                 prog["u_atlas"].value = self.shadows.atlas_uniform
             return defines
 
-        self.illum.update(chosen, render_one)
+        self.illum.update(chosen, render_one, baked)
         stats.lights_cached = len(chosen)
         stats.illum_map_renders = self.illum.renders - before
         return {i for i, _ in chosen}
@@ -441,7 +478,9 @@ class GlEngine:
         before = self.shadows.renders
         shadow_slots = self.shadows.update(shadowed)
         stats.shadow_tiles_rendered = self.shadows.renders - before
-        cached = self._cached_lights(lights, shadow_slots, stats)
+        folded = self._folded_baked(state)
+        stats.baked_folded = folded is not None
+        cached = self._cached_lights(lights, shadow_slots, stats, folded)
         # slot order: lights evaluated per pixel first, then those the illuminance map holds
         # (real surfaces stop before them), then shells of culled emitters (dark, but drawn)
         live = [x for x in lights if x.id not in cached]
@@ -455,8 +494,8 @@ class GlEngine:
             "N_LIVE": len(live),
             "N_MAT": len(self.scene.materials),
             "N_CG": len(self.scene.cg_objects),
-            "N_BAKED": len(self.gpu.baked_ids),
-            "N_CACHED": int(bool(cached)),
+            "N_BAKED": 0 if folded else len(self.gpu.baked_ids),
+            "N_CACHED": int(bool(cached) or folded is not None),
             "HAS_TABLE": self.gpu.has_table,
             "N_TABLE_ROWS": self.gpu.table_rows,
             "LUT_SIZE": self.settings.lut_size,
@@ -472,7 +511,7 @@ class GlEngine:
             self.forward.depth_prepass(cameras, t["depth_fbo"], w, h)
             t3 = self._sync()
             uniforms = self._frame_uniforms(
-                t, state, slot_lights, lights, origin, shadow_slots, cached
+                t, state, slot_lights, lights, origin, shadow_slots, cached, folded is not None
             )
             for prog in programs.all():
                 self._apply(prog, uniforms)
@@ -491,7 +530,9 @@ class GlEngine:
             prog, vao = self._relight_program(defines)
             self._apply(
                 prog,
-                self._frame_uniforms(t, state, slot_lights, lights, origin, shadow_slots, cached),
+                self._frame_uniforms(
+                    t, state, slot_lights, lights, origin, shadow_slots, cached, folded is not None
+                ),
             )
             inv = np.array([1.0 / v.exposure for v in views], dtype=np.float32)
             self._apply(prog, {"u_inv_exposure": inv.tobytes(), "u_eye_width": w})
@@ -551,6 +592,7 @@ class GlEngine:
         origin: NDArray[np.float64],
         shadow_slots: dict[str, Any],
         cached: set[str],
+        folded: bool,
     ) -> dict[str, Any]:
         """Bind this frame's textures to their fixed units and return the uniform values
         every shading program of the frame takes (`_apply` writes those a program has)."""
@@ -593,17 +635,11 @@ class GlEngine:
         if shadow_slots:
             bind("u_shadow", self.shadows.texture)
             u["u_atlas"] = self.shadows.atlas_uniform
-        if cached and self.illum is not None:
+        if (cached or folded) and self.illum is not None:
             bind("u_cached", self.illum.sum)
-        if self.gpu.baked is not None:
+        if self.gpu.baked is not None and not folded:
             bind("u_baked", self.gpu.baked)
-            gains = np.zeros((len(self.gpu.baked_ids), 3), dtype=np.float32)
-            for b, bid in enumerate(self.gpu.baked_ids):
-                live = state.baked.get(bid)
-                scale = 1.0 if live is None else live.scale
-                color = (1.0, 1.0, 1.0) if live is None else live.color
-                gains[b] = np.asarray(color) * scale
-            u["u_baked_gain"] = gains.tobytes()
+            u["u_baked_gain"] = self._baked_gains(state).tobytes()
         return u
 
     @staticmethod

@@ -4,7 +4,9 @@ pixel instead of a lighting evaluation.
 
 Each cached light has its own texel map, rendered once when it becomes still (with its
 shadows) and kept while it stays still; the relight pass reads the sum of the cached maps.
-CG objects and shells have no lightmap and always get every light per pixel.
+Baked lightmaps whose gains (scale · colour) and keyframe time are still are added into the
+same sum, resampled bilinearly at its texel centres, so the pass fetches one texture instead
+of two. CG objects and shells have no lightmap and always get every light per pixel.
 
 The rule (GpuSettings.illum_map): a light is served from the map once its position, aim,
 cone, intensity and colour have been the same for `ILLUM_MAP_STILL_FRAMES` frames in a
@@ -17,6 +19,7 @@ from __future__ import annotations
 
 from typing import Any
 
+import cv2
 import numpy as np
 
 from andon.engine.gl.scene_gpu import SceneGpu
@@ -38,7 +41,7 @@ class IlluminanceMap:
         self.sum = ctx.texture((resolution, resolution), 4, dtype="f4")
         self.sum.filter = (ctx.LINEAR, ctx.LINEAR)
         self.sum.repeat_x = self.sum.repeat_y = False
-        self._sum_ids: tuple[tuple[str, Any], ...] = ()
+        self._sum_ids: tuple[Any, ...] = ((), None)
         self._target = ctx.texture((resolution, resolution), 4, dtype="f4")
         self._fbo = ctx.framebuffer([self._target])
         self.renders = 0
@@ -58,8 +61,11 @@ class IlluminanceMap:
         self,
         cached: list[tuple[str, Any]],
         render_one: Any,
+        baked: tuple[Any, Any] | None = None,
     ) -> Any:
-        """Make the sum texture hold exactly the lights `cached` ((id, key) pairs);
+        """Make the sum texture hold exactly the lights `cached` ((id, key) pairs), plus
+        the baked term `baked` = (key, maps) when given: maps() returns (h, w, 3) lux (the
+        baked lightmaps times their gains), called only when the key changed.
         `render_one(light_id, program)` sets a program's uniforms for one light (positions
         relative to the scene anchor). Returns the sum texture."""
         wanted = dict(cached)
@@ -85,11 +91,16 @@ class IlluminanceMap:
             data = dilate(raw[..., :3].astype(np.float64), covered, passes=3).astype(np.float32)
             self._maps[light_id] = (key, None, data)
             self.renders += 1
-        ids = tuple((i, self._maps[i][0]) for i in sorted(self._maps))
+        ids = (
+            tuple((i, self._maps[i][0]) for i in sorted(self._maps)),
+            None if baked is None else baked[0],
+        )
         if ids != self._sum_ids:
             total = np.zeros((self.res, self.res, 4), dtype=np.float32)
             for _, _, data in self._maps.values():
                 total[..., :3] += data
+            if baked is not None:
+                total[..., :3] += _resample(baked[1](), self.res)
             self.sum.write(total.tobytes())
             self._sum_ids = ids
         return self.sum
@@ -102,3 +113,10 @@ class IlluminanceMap:
         self._fbo.release()
         self._target.release()
         self.sum.release()
+
+
+def _resample(maps: np.ndarray, res: int) -> np.ndarray:
+    """(res, res, 3) float32: bilinear samples of `maps` ((h, w, 3), clamped at the edges as
+    the GL sampler is) at the texel centres of a res² map over the same uv square."""
+    out = cv2.resize(maps.astype(np.float32), (res, res), interpolation=cv2.INTER_LINEAR)
+    return np.asarray(out, dtype=np.float32)

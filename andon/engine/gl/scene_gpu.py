@@ -165,7 +165,8 @@ class SceneGpu:
                     "baked_lights",
                 )
             h, w, _ = shapes.pop()
-            self.baked = self._keep(ctx.texture_array((w, h, len(self.baked_ids)), 3, dtype="f4"))
+            # RGBA: llvmpipe filters four-channel float textures faster than three
+            self.baked = self._keep(ctx.texture_array((w, h, len(self.baked_ids)), 4, dtype="f4"))
             self.baked.filter = (ctx.LINEAR, ctx.LINEAR)
             self.baked.repeat_x = self.baked.repeat_y = False
         self._ies_layers: dict[str, int] = {}
@@ -244,8 +245,10 @@ class SceneGpu:
         """Upload the lightmaps at `time` (blending keyframes) when the time changed."""
         if self.baked is None or self._baked_time == time:
             return
-        maps = [self.bundle.lightmap(b, time) for b in self.baked_ids]
-        self.baked.write(np.stack(maps).astype(np.float32).tobytes())
+        maps = np.stack([self.bundle.lightmap(b, time) for b in self.baked_ids])
+        rgba = np.zeros(maps.shape[:-1] + (4,), dtype=np.float32)
+        rgba[..., :3] = maps
+        self.baked.write(rgba.tobytes())
         self._baked_time = time
 
     def release(self) -> None:
