@@ -301,7 +301,7 @@ class GlEngine:
             out[i * 7 + 6] = (
                 0.0 if slot is None else slot.far,
                 0.0 if slot is None else slot.tan_half,
-                0.0,
+                0.0 if slot is None else slot.near,
                 0.0 if slot is None else float(slot.resolution),
             )
         return out.astype(np.float32)
@@ -621,8 +621,6 @@ class GlEngine:
             for i, light in enumerate(slot_lights):
                 if light not in lit:
                     uniforms[i * 7 + 1, 3] = 0.0
-                if light.id in cached:
-                    uniforms[i * 7 + 6, 2] = 1.0
             u["u_lights"] = uniforms.tobytes()
             shell_e = np.zeros((len(slot_lights), 3), dtype=np.float32)
             for i, light in enumerate(slot_lights):

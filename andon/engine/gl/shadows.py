@@ -1,10 +1,14 @@
 """Shadow maps in one depth atlas of square tiles, cached per light.
 
 A spot takes one perspective tile covering its outer cone; a point light or an emitter takes
-six tiles of a cube map (one per face, 90° each) or two dual-paraboloid tiles. Each texel
-stores the distance from the light to the nearest occluder over the tile's far distance, so
-every kind is compared the same way, with hardware 2×2 filtering (one `sampler2DShadow`
-fetch). Tiles are rendered relative to the scene anchor and re-rendered only when their
+six tiles of a cube map (one per face, 90° each) or two dual-paraboloid tiles. Perspective
+tiles (spots, cube faces) store the rasteriser's own window depth of the nearest occluder —
+a depth-only pass with early depth testing, about 40 % cheaper on a software rasteriser than
+writing a distance per fragment — with the near plane at `SHADOW_NEAR_RATIO` · far (or the
+light's radius, if larger), which keeps 24-bit depth finer than a twentieth of a texel out to
+the far plane. Dual-paraboloid tiles store the distance from the light over the far distance
+(their mapping is not linear in clip space). The receiver computes the same quantity for its
+kind and compares it with hardware 2×2 filtering (one `sampler2DShadow` fetch). Tiles are rendered relative to the scene anchor and re-rendered only when their
 light's position, aim or cone changed: a still light costs nothing per frame. A light that
 changed is rendered at `shadow_moving_resolution` (cheaper, softer edges while it moves);
 once it is unchanged its tiles are rendered again at full resolution, one light a frame.
@@ -36,20 +40,25 @@ CUBE_FACES = (
     ((0, 0, -1), (1, 0, 0), (0, -1, 0)),
 )
 SHADOW_SPOT, SHADOW_CUBE, SHADOW_PARABOLOID = 1, 2, 3
+# near plane of perspective tiles over their far distance: window depth then resolves
+# far · (far / near) / 2^24 ≈ 6e-5 · far at the far plane (a 512² cube face's texel there is
+# 4e-3 · far); occluders nearer the light than this (or its radius) cast no shadow
+SHADOW_NEAR_RATIO = 1e-3
 # the spot's map covers its outer cone plus this margin, so the cone edge is never clamped
 SPOT_MARGIN_DEG = 2.0
 
 
 @dataclass(frozen=True)
 class ShadowSlot:
-    """Where a light's shadow lives: its first tile, kind, far distance (m) and, for a
-    spot, tan of the map's half field of view."""
+    """Where a light's shadow lives: its first tile, kind, far distance (m), for a spot
+    tan of the map's half field of view, and the near plane (m) of perspective tiles."""
 
     first_tile: int
     kind: int
     far: float
     tan_half: float
     resolution: int  # texels a side of each of its tiles (≤ the atlas's tile size)
+    near: float
 
 
 def _perspective(tan_half: float, near: float, far: float) -> NDArray[np.float64]:
@@ -174,11 +183,12 @@ class ShadowAtlas:
 
     def _slot(self, light: AnyLight, first_tile: int, resolution: int) -> ShadowSlot:
         far = self._far(np.asarray(light.position, dtype=np.float64))
+        near = max(light.radius, far * SHADOW_NEAR_RATIO)
         if isinstance(light, SpotLight):
             tan_half = math.tan(math.radians(min(light.outer_angle + SPOT_MARGIN_DEG, 89.0)))
-            return ShadowSlot(first_tile, SHADOW_SPOT, far, tan_half, resolution)
+            return ShadowSlot(first_tile, SHADOW_SPOT, far, tan_half, resolution, near)
         kind = SHADOW_CUBE if self.settings.shadow_kind == "cube" else SHADOW_PARABOLOID
-        return ShadowSlot(first_tile, kind, far, 1.0, resolution)
+        return ShadowSlot(first_tile, kind, far, 1.0, resolution, near)
 
     def _far(self, lp: NDArray[np.float64]) -> float:
         corners = box_corners(*self.gpu.bbox)
@@ -187,14 +197,13 @@ class ShadowAtlas:
     def _render(self, light: AnyLight, first_tile: int, resolution: int) -> ShadowSlot:
         anchor = self.gpu.anchor
         lp = np.asarray(light.position, dtype=np.float64)
-        far = self._far(lp)
-        near = max(light.radius, far * 1e-6)
         basis = photometric_frame(light.direction, light.roll)
         rel = lp - anchor
         self.fbo.use()
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.disable(self.ctx.CULL_FACE)
         slot = self._slot(light, first_tile, resolution)
+        far, near = slot.far, slot.near
         views: list[tuple[NDArray[np.float64], NDArray[np.float64] | None]]
         if slot.kind == SHADOW_SPOT:
             views = [(basis.T, _perspective(slot.tan_half, near, far))]
@@ -206,12 +215,12 @@ class ShadowAtlas:
         else:
             bx, by, ax = basis[:, 0], basis[:, 1], basis[:, 2]
             views = [(np.array([bx, by, ax]), None), (np.array([bx, -by, -ax]), None)]
-        prog, vao = self._program(slot.kind == SHADOW_PARABOLOID)
+        paraboloid = slot.kind == SHADOW_PARABOLOID
+        prog, vao = self._program(paraboloid)
         prog["u_anchor_to_origin"].value = (0.0, 0.0, 0.0)
-        prog["u_light"].value = tuple(rel.astype(np.float32))
-        prog["u_far"].value = far
-        if "u_axis" in prog:
-            prog["u_axis"].value = (0.0, 0.0, 1.0)
+        if paraboloid:  # perspective tiles store window depth: no light position, no far
+            prog["u_light"].value = tuple(rel.astype(np.float32))
+            prog["u_far"].value = far
         for k, (rows, proj) in enumerate(views):
             t = first_tile + k
             vp = ((t % self.cols) * self.res, (t // self.cols) * self.res, resolution, resolution)

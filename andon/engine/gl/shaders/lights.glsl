@@ -4,7 +4,7 @@
 //   0 (position, radius)        1 (color, intensity cd | IES scale)
 //   2 (axis, kind)              3 (basis x, cos inner)      4 (basis y, cos outer)
 //   5 (IES layer | -1, transparency, first shadow tile | -1, shadow kind)
-//   6 (shadow far, spot tan(half fov), 1 if the illuminance map holds it, shadow tile texels)
+//   6 (shadow far, spot tan(half fov), shadow near (perspective tiles), shadow tile texels)
 // kind: 0 point, 1 spot, 2 emitter. shadow kind: 1 spot tile, 2 cube (6 tiles),
 // 3 dual paraboloid (2 tiles).
 
@@ -36,6 +36,12 @@ uniform vec2 u_ies_size;
 uniform sampler2DShadow u_shadow; // the atlas of square tiles
 uniform vec4 u_atlas;             // (columns, tile size, atlas width, atlas height)
 
+// The window depth a perspective tile (near n, far f, shadows.py) stores for a point at
+// distance `axial` along the tile's forward axis; 0 (lit) at or before the near plane.
+float window_depth(float axial, float n, float f) {
+    return f * (1.0 - n / max(axial, n)) / (f - n);
+}
+
 // a light's tiles may use only `res` × `res` texels of their cells (while it moves)
 vec2 tile_uv(float tile, vec2 st, float res) {
     float cols = u_atlas.x;
@@ -55,7 +61,8 @@ float visibility(int i, vec3 p, vec3 n, vec3 lp) {
     vec3 d = q - lp;
     float len = length(d);
     vec3 dir = d / max(len, 1e-30);
-    float ref = (len - 0.5 * texel) / z.x;
+    float near_len = len - 0.5 * texel;  // compared half a texel nearer the light
+    float ref = near_len / z.x;          // paraboloid tiles: distance / far
     float tile = s.z;
     int kind = SHADOW_OF(i);
     vec2 st;
@@ -64,6 +71,7 @@ float visibility(int i, vec3 p, vec3 n, vec3 lp) {
         float fz = max(dot(dir, ax), 1e-6);
         st = vec2(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz)) / (fz * z.y);
         if (any(greaterThan(abs(st), vec2(1.0)))) return 0.0;  // outside the spot's map
+        ref = window_depth(fz * near_len, z.z, z.x);
     } else if (kind == 2) {
         // the face of the major axis, (right, up) / forward of that face (CUBE_FACES in
         // shadows.py), written out: on a software rasteriser an indexed constant costs more
@@ -80,6 +88,7 @@ float visibility(int i, vec3 p, vec3 n, vec3 lp) {
             st = vec2(dir.x, dir.z >= 0.0 ? dir.y : -dir.y) / a.z;
         }
         tile += face;
+        ref = window_depth(max(a.x, max(a.y, a.z)) * near_len, z.z, z.x);
     } else {
         vec3 ax = u_lights[i * 7 + 2].xyz;
         vec3 bx = u_lights[i * 7 + 3].xyz;

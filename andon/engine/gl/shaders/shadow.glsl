@@ -1,7 +1,7 @@
-// Shadow maps: the distance from the light to the nearest occluder, divided by the map's
-// far distance, written as depth. Perspective tiles (spots and the six faces of a cube
-// map) take `u_clip_from_origin`; dual-paraboloid tiles (PARABOLOID) map directions with
-// the paraboloid of the hemisphere about `u_axis`.
+// Shadow maps. Perspective tiles (spots and the six faces of a cube map) take
+// `u_clip_from_origin` and keep the rasteriser's window depth (no fragment work, so depth is
+// tested early); dual-paraboloid tiles (PARABOLOID) map directions with the paraboloid of
+// the hemisphere about `u_axis` and write the distance from the light over `u_far`.
 
 #if defined VERTEX_SHADER
 in vec3 in_position;            // metres, relative to the scene anchor
@@ -35,10 +35,10 @@ uniform vec3 u_axis;
 uniform float u_far;
 
 void main() {
-    vec3 d = v_position - u_light;
 #if defined PARABOLOID
+    vec3 d = v_position - u_light;
     if (dot(d, u_axis) < 0.0) discard;
-#endif
     gl_FragDepth = clamp(length(d) / u_far, 0.0, 1.0);
+#endif
 }
 #endif
