@@ -9,6 +9,7 @@ void main() {
 
 #if defined FRAGMENT_SHADER
 #include "response.glsl"
+#include "pixel.glsl"
 uniform sampler2D u_captured;
 uniform float u_inv_exposure;
 uniform vec3 u_tone;
@@ -20,7 +21,7 @@ layout(location = 1) out vec4 o_relit;  // unclipped codes, for the glare's comp
 #endif
 
 void main() {
-    vec3 captured = texelFetch(u_captured, ivec2(gl_FragCoord.xy), 0).rgb * 255.0;
+    vec3 captured = at_pixel(u_captured).rgb * 255.0;
     Curves m = material_curves(u_default_material);
     vec3 relit = forward3(m, u_tone * (inverse3(m, captured) * u_inv_exposure));
     o_color = vec4(relit * u_output_scale, 1.0);

@@ -32,6 +32,7 @@ void main() {
 
 #if defined FRAGMENT_SHADER
 #include "shade.glsl"
+#include "pixel.glsl"
 in vec3 v_position;
 flat in vec3 v_normal;
 in vec2 v_uv;
@@ -51,7 +52,7 @@ layout(location = 1) out vec4 o_relit;  // unclipped codes, for the glare's comp
 void main() {
     vec3 captured = vec3(0.0);
 #if LAYER == 1
-    captured = texelFetch(u_captured, ivec2(gl_FragCoord.xy), 0).rgb * 255.0;
+    captured = at_pixel(u_captured).rgb * 255.0;
 #endif
     Curves m;
     m.a = v_curve_a;

@@ -5,6 +5,7 @@
 
 #if defined FRAGMENT_SHADER
 #include "shade.glsl"
+#include "pixel.glsl"
 
 uniform sampler2D u_captured;   // both eyes' captured RGB, side by side, row 0 = image top
 uniform sampler2D u_g0;         // position (relative to the frame origin), layer
@@ -21,8 +22,8 @@ layout(location = 1) out vec4 o_glare;
 
 void main() {
     ivec2 px = ivec2(gl_FragCoord.xy);
-    vec3 captured = texelFetch(u_captured, px, 0).rgb * 255.0;
-    vec4 g0 = texelFetch(u_g0, px, 0);
+    vec3 captured = at_pixel(u_captured).rgb * 255.0;
+    vec4 g0 = at_pixel(u_g0);
     int layer = int(g0.w + 0.5);
     float inv_exposure = u_inv_exposure[min(px.x / u_eye_width, N_VIEWS - 1)];
     vec3 relit;
@@ -30,8 +31,8 @@ void main() {
         relit = shade(material_curves(u_default_material), 0, captured, inv_exposure, vec3(0.0),
                       vec3(0.0), vec2(0.0), 0);
     } else {
-        vec4 g1 = texelFetch(u_g1, px, 0);
-        vec4 g2 = texelFetch(u_g2, px, 0);
+        vec4 g1 = at_pixel(u_g1);
+        vec4 g2 = at_pixel(u_g2);
         relit = shade(material_curves(int(g1.w + 0.5)), layer, captured, inv_exposure, g0.xyz,
                       g1.xyz, g2.xy, int(g2.z + 0.5));
     }

@@ -8,7 +8,8 @@
 // for tables only on the pixels of its table materials (branches are coherent there):
 //   forward: row `row` of u_lut, sampled with linear filtering at u = (E / e_max)^warp;
 //   inverse: row `row` of u_inverse holds f⁻¹ at the 256 integer codes — exact, since a
-//            captured pixel is an integer code.
+//            captured pixel is an integer code (read with NEAREST filtering at the texel's
+//            centre: the texel texelFetch would read, faster on llvmpipe).
 // A material's six vec4 travel as a `Curves` value: the deferred pass looks them up by the
 // G-buffer's material index, the forward passes receive them as flat varyings.
 
@@ -56,7 +57,8 @@ float curve_inverse(vec4 a, vec4 b, float c) {
 #if !defined ONLY_TABLES
     if (a.x == 2.0)
 #endif
-        return texelFetch(u_inverse, ivec2(int(clamp(c, 0.0, 255.0) + 0.5), int(b.w)), 0).r;
+        return texture(u_inverse, vec2((floor(clamp(c, 0.0, 255.0) + 0.5) + 0.5) / 256.0,
+                                       (b.w + 0.5) / float(N_TABLE_ROWS))).r;
 #endif
 #if !defined ONLY_TABLES
     return clamp(pow(max(c - a.z, 0.0) / a.y, 1.0 / a.w), 0.0, b.x);
