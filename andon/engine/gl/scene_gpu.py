@@ -137,7 +137,7 @@ class SceneGpu:
             self.lut = self._keep(
                 ctx.texture((table.shape[1], table.shape[0]), 1, table.tobytes(), dtype="f4")
             )
-            self.lut.filter = (ctx.LINEAR, ctx.LINEAR)
+            self.lut.filter = (ctx.NEAREST, ctx.NEAREST)  # interpolated by hand (response.glsl)
             self.lut.repeat_x = self.lut.repeat_y = False
             # f⁻¹ at the 256 integer codes a captured pixel can hold: exact, no interpolation
             codes = np.arange(256, dtype=np.float64)

@@ -6,7 +6,7 @@
 // Linear and power curves are evaluated in closed form (exact, and on a software rasteriser
 // cheaper than a filtered fetch). Only table channels use lookup tables, so a scene pays
 // for tables only on the pixels of its table materials (branches are coherent there):
-//   forward: row `row` of u_lut, sampled with linear filtering at u = (E / e_max)^warp;
+//   forward: row `row` of u_lut, linear between its two entries around u = (E / e_max)^warp;
 //   inverse: row `row` of u_inverse holds f⁻¹ at the 256 integer codes — exact, since a
 //            captured pixel is an integer code (read with NEAREST filtering at the texel's
 //            centre: the texel texelFetch would read, faster on llvmpipe).
@@ -39,9 +39,14 @@ float curve_forward(vec4 a, vec4 b, float e) {
 #if !defined ONLY_TABLES
     if (a.x == 2.0) {
 #endif
-        float u = pow(clamp(e / b.x, 0.0, 1.0), a.w);
-        float x = (u * float(LUT_SIZE - 1) + 0.5) / float(LUT_SIZE);
-        return texture(u_lut, vec2(x, (b.w + 0.5) / float(N_TABLE_ROWS))).r;
+        // linear between two entries read at their centres with NEAREST filtering: on
+        // llvmpipe two such reads cost far less than one filtered fetch of a 2D texture
+        float x = pow(clamp(e / b.x, 0.0, 1.0), a.w) * float(LUT_SIZE - 1);
+        float i = min(floor(x), float(LUT_SIZE - 2));
+        float v = (b.w + 0.5) / float(N_TABLE_ROWS);
+        float lo = texture(u_lut, vec2((i + 0.5) / float(LUT_SIZE), v)).r;
+        float hi = texture(u_lut, vec2((i + 1.5) / float(LUT_SIZE), v)).r;
+        return mix(lo, hi, x - i);
 #if !defined ONLY_TABLES
     }
 #endif
