@@ -105,8 +105,10 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
     build_program(
         gl.ctx, "relight.glsl", dict(base, N_LIGHTS=0, N_LIVE=0, N_CG=0, N_BAKED=0, N_CACHED=0)
     ).release()
-    for name in ("gbuffer.glsl", "shell.glsl", "downsample.glsl", "depth.glsl"):
+    for name in ("gbuffer.glsl", "shell.glsl", "depth.glsl", "copy.glsl"):
         build_program(gl.ctx, name).release()
+    for levels in (1, 2, 3):
+        build_program(gl.ctx, "downsample.glsl", {"LEVELS": levels}).release()
     build_program(gl.ctx, "shadow.glsl", {"PARABOLOID": True}).release()
     build_program(gl.ctx, "shadow.glsl").release()
     build_program(gl.ctx, "glare.glsl", {"TAPS": 5}).release()
@@ -217,6 +219,37 @@ def test_emitter_shell_and_glare_agree(gl: GlContext, make_bundle: BundleMaker) 
             # σ = 1.83 px blurred on a half-resolution layer: the documented approximation
             for _, a, _ in results:
                 assert a.within_1 >= 0.99 and a.max_diff <= 6, a  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("levels", [1, 2, 3])
+def test_glare_downsampling_is_the_mean_of_each_block(gl: GlContext, levels: int) -> None:
+    """One pass of filtered fetches averages each 2^k × 2^k block exactly (float32)."""
+    from andon.engine.gl.shaders import build_program
+
+    ctx = gl.ctx
+    rng = np.random.default_rng(7)
+    w, h = 48, 40
+    layer = (rng.random((h, w, 4)) * 255.0).astype(np.float32)
+    src = ctx.texture((w, h), 4, layer.tobytes(), dtype="f4")
+    src.filter = (ctx.LINEAR, ctx.LINEAR)
+    n = 2**levels
+    dst = ctx.texture((w // n, h // n), 4, dtype="f4")
+    fbo = ctx.framebuffer([dst])
+    prog = build_program(ctx, "downsample.glsl", {"LEVELS": levels})
+    vao = ctx.vertex_array(prog, [])
+    try:
+        src.use(0)
+        prog["u_source"].value = 0
+        fbo.use()
+        fbo.viewport = (0, 0, w // n, h // n)
+        vao.render(vertices=3)
+        got = np.frombuffer(dst.read(), np.float32).reshape(h // n, w // n, 4)[..., :3]
+    finally:
+        gl.park()
+        for obj in (vao, prog, fbo, dst, src):
+            obj.release()
+    blocks = layer[: h // n * n, : w // n * n, :3].reshape(h // n, n, w // n, n, 3)
+    np.testing.assert_allclose(got, blocks.mean(axis=(1, 3)), rtol=0, atol=1e-3)
 
 
 def test_ies_light_and_baked_lightmap_agree(

@@ -225,8 +225,10 @@ class GlEngine:
                 dtype = "f2" if self.settings.half_float else "f4"
                 t["relit"] = ctx.texture(size, 4, dtype=dtype)
                 t["layer"] = ctx.texture(size, 4, dtype=dtype)
-                for x in (t["relit"], t["layer"]):
-                    x.filter = (ctx.NEAREST, ctx.NEAREST)
+                t["relit"].filter = (ctx.NEAREST, ctx.NEAREST)
+                # the glare's downsampling averages 2×2 texels in one filtered fetch
+                t["layer"].filter = (ctx.LINEAR, ctx.LINEAR)
+                t["layer"].repeat_x = t["layer"].repeat_y = False
                 # the composite writes the 8-bit frame while it reads `relit`: its own fbo
                 t["composite_fbo"] = ctx.framebuffer([t["final"]])
                 if forward:

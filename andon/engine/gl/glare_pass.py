@@ -43,11 +43,14 @@ class GlarePass:
         self._targets: dict[tuple[int, int, int], tuple[Any, Any]] = {}
 
     def _program(self, kind: str, taps: int = 1) -> tuple[Any, Any]:
+        """The program of a pass: "down" (`taps` = levels), "blur" or "composite"."""
         key = (kind, taps)
         if key not in self._programs:
-            name = "downsample.glsl" if kind == "down" else "glare.glsl"
-            defines = {"TAPS": taps, "COMPOSITE": kind == "composite"}
-            prog = build_program(self.ctx, name, defines if name == "glare.glsl" else None)
+            if kind == "down":
+                prog = build_program(self.ctx, "downsample.glsl", {"LEVELS": taps})
+            else:
+                defines = {"TAPS": taps, "COMPOSITE": kind == "composite"}
+                prog = build_program(self.ctx, "glare.glsl", defines)
             self._programs[key] = prog
             self._vao[key] = self.ctx.vertex_array(prog, [])
         return self._programs[key], self._vao[key]
@@ -96,18 +99,8 @@ class GlarePass:
             if regions is None:
                 vao.render(vertices=3)
                 return
-            if inner:
-                rects = [r for r, _ in regions]
-            else:
-                # Downsampling and blurring run once over the box around every outer
-                # rectangle (each pass has a fixed cost on a software rasteriser): what they
-                # compute between the rectangles reads stale texels, but the composite reads
-                # only results whose every input lies in an outer rectangle.
-                x0 = min(r[0] for _, r in regions)
-                y0 = min(r[1] for _, r in regions)
-                x1 = max(r[0] + r[2] for _, r in regions)
-                y1 = max(r[1] + r[3] for _, r in regions)
-                rects = [(x0, y0, x1 - x0, y1 - y0)]
+            # each view's own rectangle: a box around both would cover the frame between them
+            rects = [r for r, _ in regions] if inner else [r for _, r in regions]
             for x, y, rw, rh in rects:
                 fbo.scissor = (x // scale, y // scale, -(-rw // scale), -(-rh // scale))
                 vao.render(vertices=3)
@@ -115,15 +108,16 @@ class GlarePass:
 
         src = layer
         cw, ch, ew = w, h, eye_width
-        for level in range(k):
-            cw, ch, ew = cw // 2, ch // 2, ew // 2
-            tex, fbo = self._target(cw, ch, 10 + level)
-            prog, vao = self._program("down")
+        if k:
+            # one pass of filtered fetches: `layer` must be filtered LINEAR
+            cw, ch, ew = w >> k, h >> k, eye_width >> k
+            tex, fbo = self._target(cw, ch, 10)
+            prog, vao = self._program("down", k)
             src.use(0)
             prog["u_source"].value = 0
             fbo.use()
             fbo.viewport = (0, 0, cw, ch)
-            draw(vao, fbo, 2 ** (level + 1))
+            draw(vao, fbo, 2**k)
             src = tex
         scale = 2**k
         for axis, s in ((0, sigma_px[0] / scale), (1, sigma_px[1] / scale)):
