@@ -642,7 +642,7 @@ def test_lights_that_stop_together_settle_to_full_resolution_shadows_and_maps(
     with moved, still:
         for k in (1, 2, 3):  # every light moves, then all stop at once
             moved.relight(views, moving_state(demo_state(1.0), k))
-        for k in range(6):
+        for k in range(10):
             a = moved.relight(views, final.model_copy(update={"version": 10 + k}))
             b = still.relight(views, final.model_copy(update={"version": 10 + k}))
         assert moved.stats.shadow_tiles_rendered == 0 and moved.stats.illum_map_renders == 0
@@ -668,6 +668,108 @@ def test_illuminance_map_of_a_smooth_light_matches_per_pixel(
         assert engine.stats.lights_cached == 1
     d = np.abs(first.astype(int) - second.astype(int))
     assert (d.max(-1) <= 1).mean() >= 0.999 and d.max() <= 2
+
+
+def test_a_chart_per_triangle_keeps_cells_apart_and_corners_inside() -> None:
+    from andon.engine.lightmap import TRIANGLE_CHART_MARGIN, triangle_atlas
+
+    rng = np.random.default_rng(3)
+    tri = rng.random((300, 3, 3)) * rng.choice([0.01, 0.05, 0.4], size=(300, 1, 1))
+    uv, (w, h) = triangle_atlas(tri, texel=0.004)
+    px = uv * [w, h]
+    # each triangle's cell: the square its corners span, grown by the margin
+    lo = px.min(axis=1) - TRIANGLE_CHART_MARGIN
+    hi = px.max(axis=1) + TRIANGLE_CHART_MARGIN
+    assert (lo >= -1e-9).all() and (hi[:, 0] <= w + 1e-9).all() and (hi[:, 1] <= h + 1e-9).all()
+    side = hi - lo
+    assert np.allclose(side[:, 0], side[:, 1]) and set(np.round(side[:, 0])) <= {8, 16, 32, 64}
+    # no two cells overlap
+    over = (lo[:, None] < hi[None] - 1e-9) & (lo[None] < hi[:, None] - 1e-9)
+    both = over.all(axis=2)
+    np.fill_diagonal(both, False)
+    assert not both.any()
+    # a longer edge gets at least as many texels
+    edge = np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=2).max(axis=1)
+    order = np.argsort(edge)
+    assert (np.diff(side[order, 0]) >= 0).all()
+
+
+def test_padding_grows_each_chart_triangle_along_its_own_plane() -> None:
+    from andon.engine.gl.illum_map import PAD_TEXELS, padded_rows
+
+    rng = np.random.default_rng(5)
+    m = 50
+    rows = np.zeros((3 * m, 11), dtype=np.float32)
+    rows[:, 0:3] = rng.normal(size=(3 * m, 3))
+    rows[:, 6:8] = rng.random((3 * m, 2))
+    grown = padded_rows(rows, (256, 128)).reshape(m, 3, 11).astype(np.float64)
+    tri = rows.reshape(m, 3, 11).astype(np.float64)
+    size = np.array([256.0, 128.0])
+    for t, g in zip(tri, grown, strict=True):
+        p, q = t[:, 6:8] * size, g[:, 6:8] * size
+        # the affine map uv -> position of the original holds at the grown corners
+        a = np.column_stack([p, np.ones(3)])
+        coef = np.linalg.solve(a, t[:, 0:3])
+        np.testing.assert_allclose(np.column_stack([q, np.ones(3)]) @ coef, g[:, 0:3], atol=1e-4)
+        # the grown triangle holds the original with a margin of PAD_TEXELS (or less at
+        # corners sharper than the miter limit): every original corner lies inside it
+        for k in range(3):
+            e = q[(k + 1) % 3] - q[k]
+            cross = e[0] * (p[:, 1] - q[k][1]) - e[1] * (p[:, 0] - q[k][0])
+            area = (q[1] - q[0])[0] * (q[2] - q[0])[1] - (q[1] - q[0])[1] * (q[2] - q[0])[0]
+            assert (np.sign(area) * cross >= -1e-6).all()
+    # a right isosceles triangle: its long edge moves out by exactly the pad
+    rows = np.zeros((3, 11), dtype=np.float32)
+    rows[:, 6:8] = [[0.25, 0.25], [0.75, 0.25], [0.25, 0.75]]
+    g = padded_rows(rows, (100, 100))[:, 6:8].astype(np.float64) * 100
+    hyp = (g[1] - g[2]) / np.linalg.norm(g[1] - g[2])
+    normal = np.array([hyp[1], -hyp[0]]) * -1.0
+    offset = np.dot(g[1] - np.array([75.0, 25.0]), normal)
+    assert abs(abs(offset) - PAD_TEXELS) < 1e-4
+
+
+def test_cg_objects_read_still_lights_from_their_chart_per_triangle(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """Still lights reach CG objects through the CG map (a chart per triangle): its pixels
+    match per-pixel lighting, and the frame agrees with the reference."""
+    v, f = plane(4.0)
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
+    bv, bf = box((-0.5, -0.4, 0.0), (0.4, 0.5, 0.6))
+    scene = make_bundle({"floor.ply": (v, f)}, cg={"crate.ply": (bv, bf)}, lightmap_uv="uv.npy")
+    np.save(scene.parent / "uv.npy", uv)
+    bundle = load_bundle(scene)
+    state = LightingState(
+        lights=(
+            PointLight(id="p", position=(0.7, -0.5, 1.1), intensity=60.0),
+            SpotLight(
+                id="s",
+                position=(-0.6, -0.6, 1.4),
+                direction=(0.4, 0.4, -1.0),
+                intensity=300.0,
+                inner_angle=15.0,
+                outer_angle=25.0,
+            ),
+        )
+    )
+    intr = Intrinsics(fx=140.0, fy=140.0, cx=95.5, cy=71.5, width=192, height=144)
+    view = View(np.full((intr.height, intr.width, 3), 70, np.uint8), intr, DOWN)
+    ref = ReferenceRelighter(bundle)
+    with (
+        GlEngine(bundle, context=gl) as cached,
+        GlEngine(bundle, GpuSettings(illum_map=False), context=gl) as exact,
+    ):
+        for k in range(4):
+            fast = cached.relight([view], state.model_copy(update={"version": k}))[0]
+        assert cached.stats.lights_cached == 2 and cached.stats.variant["CACHED_CG"]
+        slow = exact.relight([view], state)[0]
+        cg = cached.gbuffer()[0][..., 3] == 2.0
+    assert cg.sum() > 2000  # the crate fills a good part of the view
+    d = np.abs(fast.astype(int) - slow.astype(int)).max(-1)[cg]
+    assert d.max() <= 1, np.bincount(d)  # measured: 96 % equal, the rest one code off
+    # the crate's shadow on the floor: 99 % as wherever shadows are involved
+    agreement = compare(fast, ref.relight([view], state)[0], view, state, ref)
+    assert_agrees([(fast, agreement, view)], 0.99)
 
 
 def test_dual_paraboloid_seam_through_an_occluder(gl: GlContext, make_bundle: BundleMaker) -> None:

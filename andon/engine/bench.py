@@ -39,6 +39,9 @@ class Row:
     config: str
     overrides: dict[str, Any]
     moving: bool = False
+    # > 0: every light moves for this many frames, then stands for as many (p95 then holds
+    # the frames in which stopped lights enter the illuminance maps)
+    cycle: int = 0
 
 
 FULL_ROWS = (
@@ -64,6 +67,8 @@ FULL_ROWS = (
     Row("glare pyramid, sigma <= 1.5 px per level", {"glare_max_sigma": 1.5}),
     Row("half-float buffers", {"half_float": True}),
     Row("no light culling, moving", {"cull": False}, moving=True),
+    Row("CG objects lit per pixel (no CG map), still", {"cg_map": False}),
+    Row("default, lights moving 6 frames then still 6", {}, cycle=6),
 )
 LARGE_ROWS = (FULL_ROWS[0], FULL_ROWS[1], FULL_ROWS[2])
 QUICK_ROWS = (FULL_ROWS[0], FULL_ROWS[1], FULL_ROWS[2], FULL_ROWS[3], FULL_ROWS[14])
@@ -246,11 +251,14 @@ class Bench:
         size: tuple[int, int],
     ) -> dict[str, Any]:
         def frame(k: int) -> list[NDArray[np.uint8]]:
-            s = (
-                moving_state(state, k + 1)
-                if row.moving
-                else state.model_copy(update={"version": k})
-            )
+            if row.cycle:
+                # moving, or standing where the last move left the lights
+                last = k if (k // row.cycle) % 2 == 0 else (k // row.cycle) * row.cycle - 1
+                s = moving_state(state, last + 1).model_copy(update={"version": k})
+            elif row.moving:
+                s = moving_state(state, k + 1)
+            else:
+                s = state.model_copy(update={"version": k})
             return list(engine.relight(views, s))
 
         times = self._time(frame)
@@ -276,6 +284,7 @@ class Bench:
             "config": row.config,
             "resolution": list(size),
             "lights_moving": row.moving,
+            "cycle_frames": row.cycle,
             "ms_median": float(np.median(times)),
             "ms_p95": _percentile(times, 95),
             "fps_median": 1e3 / float(np.median(times)),

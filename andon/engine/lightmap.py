@@ -118,3 +118,55 @@ def atlas_uv(
     atlas.generate(pack_options=pack)
     _vmapping, indices, uvs = atlas[0]
     return np.asarray(uvs, dtype=np.float64)[np.asarray(indices)]
+
+
+# a triangle's chart sits this many texels inside its cell, so every bilinear lookup inside
+# the triangle reads texels of its own cell (filled by `dilate` around the triangle)
+TRIANGLE_CHART_MARGIN = 1.5
+
+
+def triangle_atlas(
+    triangles: NDArray[np.float64],
+    texel: float,
+    min_cell: int = 8,
+    max_cell: int = 64,
+    max_size: int = 8192,
+) -> tuple[NDArray[np.float64], tuple[int, int]]:
+    """An atlas with one chart per triangle, for geometry that has no uv of its own.
+
+    triangles : (m, 3, 3) corners, metres. Each triangle maps affinely onto a right triangle
+    in its own square cell, `TRIANGLE_CHART_MARGIN` texels from the cell's border; a cell is
+    the power of two of texels that gives the triangle's longest edge about `texel` metres
+    per texel, clamped to [min_cell, max_cell]. Cells are packed in shelves, largest first,
+    across a power-of-two width. Returns (uv (m, 3, 2) in [0, 1], (width, height) in
+    texels). Raises ValueError when a side would exceed `max_size` texels.
+    """
+    tri = np.asarray(triangles, dtype=np.float64).reshape(-1, 3, 3)
+    m = len(tri)
+    if m == 0:
+        return np.zeros((0, 3, 2)), (0, 0)
+    edge = np.linalg.norm(tri - np.roll(tri, -1, axis=1), axis=2).max(axis=1)
+    want = np.ceil(edge / texel) + 2.0 * TRIANGLE_CHART_MARGIN + 1.0
+    cells = np.clip(2 ** np.ceil(np.log2(np.maximum(want, 1.0))), min_cell, max_cell)
+    cells = cells.astype(np.int64)
+    width = int(max(2 ** np.ceil(np.log2(np.sqrt(float((cells**2).sum())))), max_cell))
+    corner = np.zeros((m, 2), dtype=np.int64)
+    x = y = row_height = 0
+    # power-of-two cells in decreasing size fill each shelf of a power-of-two width exactly
+    for k in np.argsort(-cells, kind="stable"):
+        c = int(cells[k])
+        if x + c > width:
+            x, y, row_height = 0, y + row_height, 0
+        corner[k] = (x, y)
+        row_height = max(row_height, c)
+        x += c
+    height = y + row_height
+    if width > max_size or height > max_size:
+        raise ValueError(f"a chart per triangle needs an atlas over {max_size} texels a side")
+    lo = TRIANGLE_CHART_MARGIN
+    hi = cells.astype(np.float64) - TRIANGLE_CHART_MARGIN
+    px = np.empty((m, 3, 2))
+    px[:, 0] = corner + lo
+    px[:, 1, 0], px[:, 1, 1] = corner[:, 0] + hi, corner[:, 1] + lo
+    px[:, 2, 0], px[:, 2, 1] = corner[:, 0] + lo, corner[:, 1] + hi
+    return px / [width, height], (width, height)

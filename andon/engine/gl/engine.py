@@ -63,6 +63,7 @@ TEXTURE_UNITS = {
     "u_shadow": 7,
     "u_cached": 8,
     "u_baked": 9,
+    "u_cached_cg": 10,
 }
 
 
@@ -100,7 +101,10 @@ def _read_back(fbo: Any, n: int, w: int, h: int) -> list[NDArray[np.uint8]]:
     """The (h, w, 3) RGB images of `n` views side by side in `fbo` (8-bit RGBA)."""
     raw = fbo.read(components=4, dtype="f1")
     image = np.frombuffer(raw, dtype=np.uint8).reshape(h, n * w, 4)
-    return [cv2.cvtColor(image[:, i * w : (i + 1) * w], cv2.COLOR_RGBA2RGB) for i in range(n)]
+    return [
+        np.asarray(cv2.cvtColor(image[:, i * w : (i + 1) * w], cv2.COLOR_RGBA2RGB), np.uint8)
+        for i in range(n)
+    ]
 
 
 @dataclass
@@ -185,9 +189,15 @@ class GlEngine:
         # f⁻¹(f(E estimate)) of each material, the real-illuminance estimate of shells
         e = np.asarray(self.scene.cg_real_illuminance, dtype=np.float64)[None]
         self._shell_e = [f.inverse(f.forward(e))[0] for f in self.gpu.materials]
+        # the maps (illum_map.py): the surface model's in its lightmap atlas, the CG
+        # objects' in their chart per triangle; lights are cached only with a surface map
         self.illum: IlluminanceMap | None = None
+        self.cg_illum: IlluminanceMap | None = None
         if self.settings.illum_map and bundle.surface.uv is not None:
-            self.illum = IlluminanceMap(self.ctx, self.gpu, self.settings.illum_map_resolution)
+            res = self.settings.illum_map_resolution
+            self.illum = IlluminanceMap(self.ctx, self.gpu, (res, res), layer=1)
+            if self.gpu.cg_atlas_size is not None:
+                self.cg_illum = IlluminanceMap(self.ctx, self.gpu, self.gpu.cg_atlas_size, layer=2)
         self._still: dict[str, tuple[Any, int]] = {}
         self._baked_still: tuple[Any, int] = (None, 0)
         self.stats = FrameStats()
@@ -321,8 +331,8 @@ class GlEngine:
                 gains[b] = np.asarray(live.color) * live.scale
         return gains
 
-    def _folded_baked(self, state: LightingState) -> tuple[Any, Any] | None:
-        """The baked term for the illuminance map's sum — (key, maps) — once the gains and
+    def _folded_baked(self, state: LightingState) -> tuple[Any, NDArray[np.float32]] | None:
+        """The baked term for the illuminance map's sum — (key, gains) — once the gains and
         the keyframe time have been the same for ILLUM_MAP_STILL_FRAMES frames; None while
         they change (the shading pass then samples the lightmaps itself)."""
         if self.illum is None or not self.gpu.baked_ids:
@@ -333,21 +343,14 @@ class GlEngine:
         self._baked_still = (key, count)
         if count < ILLUM_MAP_STILL_FRAMES:
             return None
-
-        def maps() -> NDArray[np.float64]:
-            total = np.zeros_like(self.bundle.lightmap(self.gpu.baked_ids[0], state.time))
-            for b, bid in enumerate(self.gpu.baked_ids):
-                total += self.bundle.lightmap(bid, state.time) * gains[b].astype(np.float64)
-            return total
-
-        return key, maps
+        return key, gains
 
     def _cached_lights(
         self,
         lights: list[AnyLight],
         shadow_slots: dict[str, Any],
         stats: FrameStats,
-        baked: tuple[Any, Any] | None,
+        baked: tuple[Any, NDArray[np.float32]] | None,
     ) -> set[str]:
         """Ids of the lights served from the illuminance map this frame (the rule is in
         illum_map.py), after bringing the map up to date (with the `baked` term folded
@@ -363,13 +366,17 @@ class GlEngine:
         self._still = still
         # a map is kept while its light and the resolution of its shadow tiles stay the same
         # (tiles of a light that just stopped may reach full resolution a frame later)
-        chosen = [
+        ready = [
             (i, (k, shadow_slots[i].resolution if i in shadow_slots else 0))
             for i, (k, c) in still.items()
             if c >= ILLUM_MAP_STILL_FRAMES
         ]
+        # at most one light enters the maps a frame (lights that stop together do not make
+        # one slow frame); the others stay per pixel until their turn
+        chosen = [x for x in ready if self.illum.holds(*x)]
+        chosen += [x for x in ready if not self.illum.holds(*x)][:1]
         by_id = {x.id: x for x in lights}
-        before = self.illum.renders
+        before = self.illum.renders + (self.cg_illum.renders if self.cg_illum else 0)
 
         def render_one(light_id: str, prog: Any) -> dict[str, Any]:
             light = by_id[light_id]
@@ -400,8 +407,11 @@ class GlEngine:
             return defines
 
         self.illum.update(chosen, render_one, baked)
+        if self.cg_illum is not None:
+            self.cg_illum.update(chosen, render_one)
         stats.lights_cached = len(chosen)
-        stats.illum_map_renders = self.illum.renders - before
+        after = self.illum.renders + (self.cg_illum.renders if self.cg_illum else 0)
+        stats.illum_map_renders = after - before
         return {i for i, _ in chosen}
 
     def _sync(self) -> float:
@@ -498,6 +508,7 @@ class GlEngine:
             "N_CG": len(self.scene.cg_objects),
             "N_BAKED": 0 if folded else len(self.gpu.baked_ids),
             "N_CACHED": int(bool(cached) or folded is not None),
+            "CACHED_CG": bool(cached) and self.cg_illum is not None,
             "HAS_TABLE": self.gpu.has_table,
             "N_TABLE_ROWS": self.gpu.table_rows,
             "LUT_SIZE": self.settings.lut_size,
@@ -637,6 +648,8 @@ class GlEngine:
             u["u_atlas"] = self.shadows.atlas_uniform
         if (cached or folded) and self.illum is not None:
             bind("u_cached", self.illum.sum)
+        if cached and self.cg_illum is not None:
+            bind("u_cached_cg", self.cg_illum.sum)
         if self.gpu.baked is not None and not folded:
             bind("u_baked", self.gpu.baked)
             u["u_baked_gain"] = self._baked_gains(state).tobytes()
@@ -693,8 +706,9 @@ class GlEngine:
         self._gbuffer_prog.release()
         self.forward.release()
         self.glare.release()
-        if self.illum is not None:
-            self.illum.release()
+        for m in (self.illum, self.cg_illum):
+            if m is not None:
+                m.release()
         self.shadows.release()
         self.gpu.release()
         if self._own_context:

@@ -1,122 +1,252 @@
-"""The paper's illuminance map (照度マップ): ΔE of still lights stored per lightmap texel
-of the surface model, so a frame whose lights did not move pays one texture fetch per real
-pixel instead of a lighting evaluation.
+"""The paper's illuminance map (照度マップ): ΔE of still lights stored per texel, so a frame
+whose lights did not move pays one texture fetch per pixel instead of a lighting evaluation.
 
-Each cached light has its own texel map, rendered once when it becomes still (with its
-shadows) and kept while it stays still; the relight pass reads the sum of the cached maps.
-Baked lightmaps whose gains (scale · colour) and keyframe time are still are added into the
-same sum, resampled bilinearly at its texel centres, so the pass fetches one texture instead
-of two. CG objects and shells have no lightmap and always get every light per pixel.
+Two maps exist: the surface model's, in its lightmap atlas, and (when the scene has CG
+objects) the CG objects', in an atlas of one chart per triangle (`lightmap.triangle_atlas`).
+Each cached light has its own texel map per atlas, rendered once when it becomes still (with
+its shadows) and kept while it stays still; the shading passes read the sum of the cached
+maps. Baked lightmaps whose gains (scale · colour) and keyframe time are still are added into
+the surface sum, sampled bilinearly at its texel centres, so the pass fetches one texture
+instead of two. Shells always get every light per pixel.
 
-The rule (GpuSettings.illum_map): a light is served from the map once its position, aim,
-cone, intensity and colour have been the same for `ILLUM_MAP_STILL_FRAMES` frames in a
-row, when the scene has a lightmap atlas; a light that changes goes back to per-pixel
-evaluation that same frame. Its price is the map's resolution: bilinear texels blur shadow
-and cone edges (`andon bench` reports the error against the per-pixel path).
+Everything stays on the GPU: a light's map is its texels pass, padded by drawing each
+triangle again grown by `PAD_TEXELS` in uv (positions extrapolated along the triangle's own
+plane) behind the triangles themselves, so bilinear lookups at chart borders read the light
+just outside the border rather than black; sums are additive passes. No read-back, so a
+light that stops costs a few milliseconds, not a stall.
+
+The rule (GpuSettings.illum_map): a light is served from the maps once its position, aim,
+cone, intensity and colour have been the same for `ILLUM_MAP_STILL_FRAMES` frames in a row,
+when the scene has a lightmap atlas, at most one light entering a frame; a light that
+changes goes back to per-pixel evaluation that same frame. Its price is the maps'
+resolution: bilinear texels blur shadow and cone edges (`andon bench` reports the error
+against the per-pixel path).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any
 
-import cv2
 import numpy as np
+from numpy.typing import NDArray
 
 from andon.engine.gl.scene_gpu import SceneGpu
 from andon.engine.gl.shaders import build_program
-from andon.engine.lightmap import dilate
 
 ILLUM_MAP_STILL_FRAMES = 2
+# texels by which each triangle is grown around its chart (covers a bilinear footprint)
+PAD_TEXELS = 2.0
+# a grown corner moves at most this many pads (sharp corners would otherwise spike)
+_MAX_MITER = 3.0
+
+RenderOne = Callable[[str, Any], dict[str, Any]]
+
+
+def padded_rows(
+    rows: NDArray[np.float32], size: tuple[int, int], pad: float = PAD_TEXELS
+) -> NDArray[np.float32]:
+    """The triangles of `rows` (3·m, 11: position, normal, uv, ids) grown by `pad` texels
+    of an atlas of `size` (width, height) texels in uv, each corner's position extrapolated
+    affinely from its own triangle (so the padding holds the light on the triangle's plane
+    just past the chart's border). Triangles of no area in uv are kept as they are."""
+    tri = rows.reshape(-1, 3, rows.shape[1]).astype(np.float64)
+    scale = np.asarray(size, dtype=np.float64)
+    p = tri[:, :, 6:8] * scale  # texel units
+    e = np.roll(p, -1, axis=1) - p  # edge k runs from corner k to k + 1
+    area2 = e[:, 0, 0] * e[:, 1, 1] - e[:, 0, 1] * e[:, 1, 0]
+    ok = np.abs(area2) > 1e-9
+    sign = np.where(area2 >= 0.0, 1.0, -1.0)[:, None]
+    length = np.maximum(np.linalg.norm(e, axis=2, keepdims=True), 1e-12)
+    # outward unit normal of each edge (counter-clockwise triangles: to the right)
+    out = np.stack([e[..., 1], -e[..., 0]], axis=-1) / length * sign[..., None]
+    prev = np.roll(out, 1, axis=1)  # the edge ending at corner k
+    bis = out + prev
+    denom = np.maximum(1.0 + np.sum(out * prev, axis=2, keepdims=True), 1e-6)
+    move = pad * bis / denom
+    norm = np.linalg.norm(move, axis=2, keepdims=True)
+    move *= np.minimum(1.0, _MAX_MITER * pad / np.maximum(norm, 1e-12))
+    q = p + np.where(ok[:, None, None], move, 0.0)
+    # barycentric coordinates of the grown corners in their own triangle
+    a, b, c = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+    det = np.where(ok, area2, 1.0)[:, None]
+    w1 = (
+        (q[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1])
+        - (c[..., 0] - a[..., 0]) * (q[..., 1] - a[..., 1])
+    ) / det
+    w2 = (
+        (b[..., 0] - a[..., 0]) * (q[..., 1] - a[..., 1])
+        - (q[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
+    ) / det
+    w = np.stack([1.0 - w1 - w2, w1, w2], axis=-1)  # (m, 3 corners, 3 weights)
+    grown = tri.copy()
+    grown[:, :, 0:3] = np.einsum("mkj,mjd->mkd", w, tri[:, :, 0:3])
+    grown[:, :, 6:8] = q / scale
+    return grown.reshape(-1, rows.shape[1]).astype(np.float32)
 
 
 class IlluminanceMap:
-    """Per-light texel maps and their sum. Owned by the engine on its GL thread."""
+    """Per-light texel maps of one layer's triangles (1 surface, 2 CG) in an atlas of
+    `size` (width, height) texels, and their sum. Owned by the engine on its GL thread;
+    `release()` frees everything."""
 
-    def __init__(self, ctx: Any, gpu: SceneGpu, resolution: int) -> None:
+    def __init__(self, ctx: Any, gpu: SceneGpu, size: tuple[int, int], layer: int) -> None:
         self.ctx = ctx
         self.gpu = gpu
-        self.res = resolution
-        self._maps: dict[str, tuple[Any, Any, np.ndarray]] = {}  # id -> (key, texture, data)
-        self._programs: dict[tuple[Any, ...], tuple[Any, Any]] = {}
-        self.sum = ctx.texture((resolution, resolution), 4, dtype="f4")
+        self.size = size
+        self.layer = layer
+        first, count = gpu.layer_range(layer)
+        rows = gpu.rows[first : first + count]
+        self._vbo = ctx.buffer(rows.tobytes())
+        self._grown = ctx.buffer(padded_rows(rows, size).tobytes())
+        self._maps: dict[str, tuple[Any, Any, Any]] = {}  # id -> (key, texture, fbo)
+        self._spare: list[tuple[Any, Any]] = []
+        self._programs: dict[tuple[Any, ...], tuple[Any, Any, Any]] = {}
+        self._depth = ctx.depth_renderbuffer(size)
+        self.sum = self._texture()
         self.sum.filter = (ctx.LINEAR, ctx.LINEAR)
-        self.sum.repeat_x = self.sum.repeat_y = False
+        self._sum_fbo = ctx.framebuffer([self.sum])
         self._sum_ids: tuple[Any, ...] = ((), None)
-        self._target = ctx.texture((resolution, resolution), 4, dtype="f4")
-        self._fbo = ctx.framebuffer([self._target])
+        self._add: tuple[Any, Any] | None = None
+        self._baked: tuple[Any, Any] | None = None
         self.renders = 0
 
-    def _program(self, defines: dict[str, Any]) -> tuple[Any, Any]:
+    def _texture(self) -> Any:
+        tex = self.ctx.texture(self.size, 4, dtype="f4")
+        tex.filter = (self.ctx.NEAREST, self.ctx.NEAREST)
+        tex.repeat_x = tex.repeat_y = False
+        return tex
+
+    def _program(self, defines: dict[str, Any]) -> tuple[Any, Any, Any]:
         key = tuple(sorted(defines.items()))
         if key not in self._programs:
             prog = build_program(self.ctx, "texels.glsl", defines)
-            vao = self.ctx.vertex_array(
-                prog,
-                [(self.gpu.vbo, "3f 3f 2f 3f", "in_position", "in_normal", "in_uv", "in_ids")],
-            )
-            self._programs[key] = (prog, vao)
+            fmt = ("3f 3f 2f 3f", "in_position", "in_normal", "in_uv", "in_ids")
+            vao = self.ctx.vertex_array(prog, [(self._vbo, *fmt)], skip_errors=True)
+            grown = self.ctx.vertex_array(prog, [(self._grown, *fmt)], skip_errors=True)
+            self._programs[key] = (prog, vao, grown)
         return self._programs[key]
+
+    def _render(self, light_id: str, render_one: RenderOne) -> tuple[Any, Any]:
+        if self._spare:
+            tex, fbo = self._spare.pop()
+        else:
+            tex = self._texture()
+            fbo = self.ctx.framebuffer([tex], self._depth)
+        defines = render_one(light_id, None)
+        prog, vao, grown = self._program(defines)
+        render_one(light_id, prog)
+        ctx = self.ctx
+        fbo.use()
+        fbo.viewport = (0, 0, *self.size)
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        ctx.enable(ctx.DEPTH_TEST)
+        ctx.depth_func = "<"
+        ctx.disable(ctx.CULL_FACE)
+        # the triangles in front, their grown copies behind: padding fills only what no
+        # triangle covers
+        prog["u_depth"].value = 0.0
+        vao.render()
+        prog["u_depth"].value = 0.5
+        grown.render()
+        self.renders += 1
+        return tex, fbo
+
+    def holds(self, light_id: str, key: Any) -> bool:
+        """Whether the map of `light_id` is held for exactly `key`."""
+        held = self._maps.get(light_id)
+        return held is not None and held[0] == key
 
     def update(
         self,
         cached: list[tuple[str, Any]],
-        render_one: Any,
-        baked: tuple[Any, Any] | None = None,
+        render_one: RenderOne,
+        baked: tuple[Any, NDArray[np.float32]] | None = None,
     ) -> Any:
-        """Make the sum texture hold exactly the lights `cached` ((id, key) pairs), plus
-        the baked term `baked` = (key, maps) when given: maps() returns (h, w, 3) lux (the
-        baked lightmaps times their gains), called only when the key changed.
-        `render_one(light_id, program)` sets a program's uniforms for one light (positions
-        relative to the scene anchor). Returns the sum texture."""
+        """Make the sum texture hold exactly the lights `cached` ((id, key) pairs), plus,
+        when given, `baked` = (key, gains (n_baked, 3)): the scene's baked lightmaps (as
+        `SceneGpu.update_baked` last uploaded them) times their gains, re-summed only
+        when the key changed. `render_one(light_id, program)` sets a program's uniforms and
+        textures for one light (positions relative to the scene anchor) and returns the
+        program's defines. Returns the sum texture."""
         wanted = dict(cached)
         for light_id in list(self._maps):
             if wanted.get(light_id) != self._maps[light_id][0]:
-                self._maps.pop(light_id)
+                _, tex, fbo = self._maps.pop(light_id)
+                self._spare.append((tex, fbo))
+        added = []
         for light_id, key in cached:
-            if light_id in self._maps:
-                continue
-            defines = render_one(light_id, None)
-            prog, vao = self._program(defines)
-            render_one(light_id, prog)
-            self._fbo.use()
-            self._fbo.viewport = (0, 0, self.res, self.res)
-            self._fbo.clear(0.0, 0.0, 0.0, 0.0)
-            self.ctx.disable(self.ctx.DEPTH_TEST)
-            vao.render()
-            raw = np.frombuffer(self._target.read(), dtype=np.float32).reshape(
-                self.res, self.res, 4
-            )
-            covered = raw[..., 3] > 0.5
-            # fill the padding around each chart so bilinear lookups at seams stay lit
-            data = dilate(raw[..., :3].astype(np.float64), covered, passes=3).astype(np.float32)
-            self._maps[light_id] = (key, None, data)
-            self.renders += 1
-        ids = (
-            tuple((i, self._maps[i][0]) for i in sorted(self._maps)),
-            None if baked is None else baked[0],
-        )
-        if ids != self._sum_ids:
-            total = np.zeros((self.res, self.res, 4), dtype=np.float32)
-            for _, _, data in self._maps.values():
-                total[..., :3] += data
-            if baked is not None:
-                total[..., :3] += _resample(baked[1](), self.res)
-            self.sum.write(total.tobytes())
-            self._sum_ids = ids
+            if light_id not in self._maps:
+                self._maps[light_id] = (key, *self._render(light_id, render_one))
+                added.append(light_id)
+        held = tuple((i, self._maps[i][0]) for i in sorted(self._maps))
+        baked_key = None if baked is None else baked[0]
+        if (held, baked_key) != self._sum_ids:
+            # lights that only joined are added to the sum as it is; anything else (a light
+            # left, the baked gains changed) sums everything again
+            kept = tuple((i, k) for i, k in held if i not in added)
+            if (kept, baked_key) == self._sum_ids:
+                self._add_to_sum([self._maps[i][1] for i in added], None, clear=False)
+            else:
+                self._add_to_sum([tex for _, tex, _ in self._maps.values()], baked, clear=True)
+            self._sum_ids = (held, baked_key)
         return self.sum
 
+    def _add_to_sum(
+        self, maps: list[Any], baked: tuple[Any, NDArray[np.float32]] | None, clear: bool
+    ) -> None:
+        ctx = self.ctx
+        fbo = self._sum_fbo
+        fbo.use()
+        fbo.viewport = (0, 0, *self.size)
+        if clear:
+            fbo.clear(0.0, 0.0, 0.0, 0.0)
+        ctx.disable(ctx.DEPTH_TEST)
+        ctx.enable(ctx.BLEND)
+        ctx.blend_func = ctx.ONE, ctx.ONE
+        try:
+            if maps:
+                if self._add is None:
+                    prog = build_program(ctx, "texels_sum.glsl")
+                    self._add = (prog, ctx.vertex_array(prog, []))
+                prog, vao = self._add
+                prog["u_map"].value = 0
+                for tex in maps:
+                    tex.use(0)
+                    vao.render(vertices=3)
+            if baked is not None and self.gpu.baked is not None:
+                n = len(self.gpu.baked_ids)
+                if self._baked is None:
+                    prog = build_program(ctx, "texels_sum.glsl", {"N_BAKED": n})
+                    self._baked = (prog, ctx.vertex_array(prog, []))
+                prog, vao = self._baked
+                self.gpu.baked.use(0)
+                prog["u_baked"].value = 0
+                prog["u_baked_gain"].write(np.asarray(baked[1], dtype=np.float32).tobytes())
+                prog["u_texel"].value = (1.0 / self.size[0], 1.0 / self.size[1])
+                vao.render(vertices=3)
+        finally:
+            ctx.disable(ctx.BLEND)
+            ctx.blend_func = ctx.SRC_ALPHA, ctx.ONE_MINUS_SRC_ALPHA
+
     def release(self) -> None:
-        for prog, vao in self._programs.values():
+        for prog, vao, grown in self._programs.values():
+            grown.release()
             vao.release()
             prog.release()
         self._programs.clear()
-        self._fbo.release()
-        self._target.release()
+        for extra in (self._add, self._baked):
+            if extra is not None:
+                extra[1].release()
+                extra[0].release()
+        maps = [(t, f) for _, t, f in self._maps.values()] + self._spare
+        for tex, fbo in maps:
+            fbo.release()
+            tex.release()
+        self._maps.clear()
+        self._spare.clear()
+        self._sum_fbo.release()
         self.sum.release()
-
-
-def _resample(maps: np.ndarray, res: int) -> np.ndarray:
-    """(res, res, 3) float32: bilinear samples of `maps` ((h, w, 3), clamped at the edges as
-    the GL sampler is) at the texel centres of a res² map over the same uv square."""
-    out = cv2.resize(maps.astype(np.float32), (res, res), interpolation=cv2.INTER_LINEAR)
-    return np.asarray(out, dtype=np.float32)
+        self._depth.release()
+        self._grown.release()
+        self._vbo.release()

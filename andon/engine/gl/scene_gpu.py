@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from andon.engine.bundle import Geometry, SceneBundle
 from andon.engine.errors import InputError
+from andon.engine.lightmap import triangle_atlas
 from andon.engine.response import LinearResponse, PowerResponse, TableResponse
 
 LAYER_SURFACE = 1.0
@@ -38,6 +39,8 @@ class GpuSettings:
     paraboloid_edge: float = 0.15  # m, tessellation of the geometry for paraboloid maps
     illum_map: bool = True  # serve still lights from the illuminance map (illum_map.py)
     illum_map_resolution: int = 1024
+    cg_map: bool = True  # ... on CG objects too, from a chart per triangle (illum_map.py)
+    cg_map_texel: float = 0.004  # m per texel of the CG objects' charts
     forward: bool = True  # shade while rasterising (depth pre-pass) instead of a G-buffer pass
     profile: bool = False  # wait for the GPU after each stage, so stage times are true
 
@@ -99,6 +102,18 @@ class SceneGpu:
         self.anchor = 0.5 * (self.bbox[0] + self.bbox[1])
         self.extent = float(np.linalg.norm(self.bbox[1] - self.bbox[0]))
         rows = np.concatenate([_unindexed(g, layer, self.anchor) for g, layer in layers])
+        # CG objects have no lightmap: their uv is a chart per triangle, for the CG map
+        self.cg_atlas_size: tuple[int, int] | None = None  # (width, height) texels
+        if bundle.cg is not None and settings.cg_map:
+            cg = rows[:, 8] == LAYER_CG
+            try:
+                uv, self.cg_atlas_size = triangle_atlas(
+                    rows[cg, :3].astype(np.float64).reshape(-1, 3, 3), settings.cg_map_texel
+                )
+            except ValueError:  # too many or too large triangles: CG lit per pixel only
+                self.cg_atlas_size = None
+            else:
+                rows[cg, 6:8] = uv.reshape(-1, 2)
         # triangles grouped by (layer, table material) so the forward path can draw each
         # group with its own shader variant (table lookups only where a table model is)
         table_channels: NDArray[np.bool_] = np.array(
@@ -121,6 +136,7 @@ class SceneGpu:
             mats = np.unique(rows[3 * idx, 9].astype(int))
             self.only_tables[key] = key[1] and bool(all_table[mats].all())
         self._objects: list[Any] = []
+        self.rows = rows  # (n_vertices, 11) float32, as in `vbo`
         self.vbo = self._keep(ctx.buffer(rows.tobytes()))
         self.n_vertices = len(rows)
         # the triangles in the opposite order (vertex order within each kept)
@@ -196,6 +212,15 @@ class SceneGpu:
                 out[2 * i] = (1.0, ch.scale, ch.offset, ch.exponent)
                 out[2 * i + 1] = (ch.saturation_lux, ch.black_level, ch.max_code, -1.0)
         return out, rows
+
+    def layer_range(self, layer: int) -> tuple[int, int]:
+        """(first vertex, count) of the triangles of `layer` (1 surface, 2 CG): the draw
+        groups are ordered by layer, so each layer's are contiguous."""
+        spans = [span for (lay, _), span in self.draws.items() if lay == layer]
+        if not spans:
+            return 0, 0
+        first = min(f for f, _ in spans)
+        return first, sum(c for _, c in spans)
 
     @property
     def has_table(self) -> bool:

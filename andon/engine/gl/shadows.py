@@ -5,10 +5,11 @@ six tiles of a cube map (one per face, 90° each) or two dual-paraboloid tiles. 
 tiles (spots, cube faces) store the rasteriser's own window depth of the nearest occluder —
 a depth-only pass with early depth testing, about 40 % cheaper on a software rasteriser than
 writing a distance per fragment — with the near plane at `SHADOW_NEAR_RATIO` · far (or the
-light's radius, if larger), which keeps 24-bit depth finer than a twentieth of a texel out to
-the far plane. Dual-paraboloid tiles store the distance from the light over the far distance
-(their mapping is not linear in clip space). The receiver computes the same quantity for its
-kind and compares it with hardware 2×2 filtering (one `sampler2DShadow` fetch). Tiles are rendered relative to the scene anchor and re-rendered only when their
+light's radius, if larger), which keeps 24-bit depth finer than a twentieth of a texel out
+to the far plane. Dual-paraboloid tiles store the distance from the light over the far
+distance (their mapping is not linear in clip space). The receiver computes the same
+quantity for its kind and compares it with hardware 2×2 filtering (one `sampler2DShadow`
+fetch). Tiles are rendered relative to the scene anchor and re-rendered only when their
 light's position, aim or cone changed: a still light costs nothing per frame. A light that
 changed is rendered at `shadow_moving_resolution` (cheaper, softer edges while it moves);
 once it is unchanged its tiles are rendered again at full resolution, one light a frame.

@@ -5,8 +5,17 @@
 // Layers: 0 background (no surface), 1 real surface, 2 CG object, 3 emitter shell.
 
 #include "response.glsl"
+// real surfaces (and CG objects, with their map: CACHED_CG) stop before the slots the
+// illuminance maps hold
+#if defined CACHED_CG
+#define CG_COUNT N_LIVE
+#else
+#define CG_COUNT N_LIGHTS
+#endif
 #if defined LAYER && LAYER == 1
 #define FIXED_COUNT N_LIVE
+#elif defined LAYER && LAYER == 2
+#define FIXED_COUNT CG_COUNT
 #elif defined LAYER
 #define FIXED_COUNT N_LIGHTS
 #endif
@@ -26,9 +35,13 @@ uniform vec3 u_baked_gain[N_BAKED];    // scale · colour
 #if N_CACHED > 0
 uniform sampler2D u_cached;            // ΔE of the still lights per lightmap texel, lux
 #endif
+#if defined CACHED_CG
+uniform sampler2D u_cached_cg;         // the same per texel of the CG objects' charts
+#endif
 
 // Relit codes (unclipped) of a pixel: `captured` codes, `inv_exposure` of its view, position
-// `p` relative to the frame origin, unit normal `n`, lightmap `uv`, object (CG) or light slot
+// `p` relative to the frame origin, unit normal `n`, lightmap `uv` (CG objects: their chart
+// per triangle), object (CG) or light slot
 // (shell) `obj`, and the curves `m` of its material.
 vec3 shade(Curves m, int layer, vec3 captured, float inv_exposure, vec3 p, vec3 n, vec2 uv,
            int obj) {
@@ -54,7 +67,8 @@ vec3 shade(Curves m, int layer, vec3 captured, float inv_exposure, vec3 p, vec3 
 #if N_LIGHTS > 0 && defined LAYER
     delta += lights_fixed(p, n, LAYER == 3 ? obj : -1);
 #elif N_LIGHTS > 0
-    delta += lights_illuminance(p, n, layer == 3 ? obj : -1, layer == 1 ? N_LIVE : N_LIGHTS);
+    delta += lights_illuminance(p, n, layer == 3 ? obj : -1,
+                                layer == 1 ? N_LIVE : (layer == 2 ? CG_COUNT : N_LIGHTS));
 #endif
     if (layer == 1) {
 #if N_BAKED > 0
@@ -65,5 +79,8 @@ vec3 shade(Curves m, int layer, vec3 captured, float inv_exposure, vec3 p, vec3 
         delta += texture(u_cached, uv).rgb;
 #endif
     }
+#if defined CACHED_CG
+    if (layer == 2) delta += texture(u_cached_cg, uv).rgb;
+#endif
     return forward3(m, u_tone * e + delta);
 }
