@@ -650,6 +650,52 @@ def test_lights_that_stop_together_settle_to_full_resolution_shadows_and_maps(
             assert np.array_equal(x, y)
 
 
+def test_cube_faces_out_of_view_are_left_out() -> None:
+    from andon.engine.gl.shadows import CUBE_FACES, visible_faces
+
+    light = np.zeros(3)
+    # a box of points ahead along +x, within 30° of the axis: only the +x face sees it
+    box_pts = np.array([[x, y, z] for x in (2.0, 3.0) for y in (-1.0, 1.0) for z in (-1.0, 1.0)])
+    assert visible_faces(light, [box_pts]) == {0}
+    assert CUBE_FACES[0][0] == (1, 0, 0)
+    # straddling the +x/+y edge: both faces; around the light: all six
+    edge = box_pts + np.array([0.0, 2.5, 0.0])
+    assert visible_faces(light, [edge]) == {0, 2}
+    around = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    assert visible_faces(light, [around]) == set(range(6))
+    assert visible_faces(light, [box_pts, -box_pts]) == {0, 1}
+
+
+def test_moving_cube_maps_render_only_faces_in_view_and_change_nothing(
+    gl: GlContext, tmp_path: Path
+) -> None:
+    """While lights move and the views turn, cube maps hold only the faces in view: every
+    frame equals an engine that renders all six, with fewer tiles rendered."""
+    from andon.engine.bench import moving_state
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    rig = bundle.scene.rig("hmd")
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    ref = ReferenceRelighter(bundle)
+    path = bundle.scene.camera_paths[0]
+    some = GlEngine(bundle, context=gl)
+    every = GlEngine(bundle, GpuSettings(shadow_view_faces=False), context=gl)
+    with some, every:
+        tiles = [0, 0]
+        for k in range(8):  # moving for 5 frames, then standing; the camera walks on
+            poses = view_poses(rig, path_pose(path, 0.5 + 0.6 * k))
+            views = [View(ref.capture(intr, p), intr, p) for p in poses]
+            state = moving_state(demo_state(1.0), min(k, 4) + 1).model_copy(update={"version": k})
+            a = some.relight(views, state)
+            b = every.relight(views, state)
+            tiles[0] += some.stats.shadow_tiles_rendered
+            tiles[1] += every.stats.shadow_tiles_rendered
+            for x, y in zip(a, b, strict=True):
+                assert np.array_equal(x, y), k
+    assert tiles[0] < tiles[1]
+
+
 def test_illuminance_map_of_a_smooth_light_matches_per_pixel(
     gl: GlContext, make_bundle: BundleMaker
 ) -> None:

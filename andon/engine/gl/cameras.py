@@ -45,6 +45,19 @@ def depth_range(
     return max(far * 1e-6, 1e-4), far
 
 
+def frustum_corners(cam: Camera) -> NDArray[np.float64]:
+    """(8, 3) world corners of a camera's view frustum, from the eye (near plane) to the
+    far plane: every point the view can see lies in their convex hull."""
+    intr, pose = cam.view.intrinsics, cam.view.pose
+    eye = np.asarray(pose.position, dtype=np.float64)
+    out = []
+    for u in (0.0, float(intr.width)):
+        for v in (0.0, float(intr.height)):
+            ray = pose.rotation @ np.array([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0])
+            out += [eye + cam.near * ray, eye + cam.far * ray]
+    return np.asarray(out)
+
+
 def frame_cameras(
     views: Sequence[View],
     origin: NDArray[np.float64],

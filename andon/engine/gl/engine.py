@@ -35,6 +35,7 @@ from andon.engine.gl.cameras import (
     Camera,
     draw_shells,
     frame_cameras,
+    frustum_corners,
     geometry_uniforms,
     shell_rect,
 )
@@ -366,10 +367,13 @@ class GlEngine:
         self._still = still
         # a map is kept while its light and the resolution of its shadow tiles stay the same
         # (tiles of a light that just stopped may reach full resolution a frame later)
+        # only whole tiles serve the maps: those at full resolution (moving ones may hold
+        # just the cube faces in view)
         ready = [
             (i, (k, shadow_slots[i].resolution if i in shadow_slots else 0))
             for i, (k, c) in still.items()
             if c >= ILLUM_MAP_STILL_FRAMES
+            and (i not in shadow_slots or shadow_slots[i].resolution == self.shadows.res)
         ]
         # at most one light enters the maps a frame (lights that stop together do not make
         # one slow frame); the others stay per pixel until their turn
@@ -488,7 +492,8 @@ class GlEngine:
         # exist: emitters that were culled still get a (dark) slot for their shell
         shadowed = [x for x in lights if x.shadows]
         before = self.shadows.renders
-        shadow_slots = self.shadows.update(shadowed)
+        frusta = [frustum_corners(c) for c in cameras] if self.settings.shadow_view_faces else None
+        shadow_slots = self.shadows.update(shadowed, frusta)
         stats.shadow_tiles_rendered = self.shadows.renders - before
         folded = self._folded_baked(state)
         stats.baked_folded = folded is not None

@@ -33,6 +33,7 @@ class GpuSettings:
     shadow_resolution: int = 1024
     shadow_moving_resolution: int = 512  # tiles of a light that moved this frame (0: same)
     shadow_kind: str = "cube"  # "cube" or "paraboloid" for point lights and emitters
+    shadow_view_faces: bool = True  # moving lights' cube maps: only the faces in view
     glare_max_sigma: float = 3.0  # px at the blurred level; larger σ blurs a downsampled layer
     half_float: bool = False
     cull: bool = True

@@ -13,6 +13,9 @@ fetch). Tiles are rendered relative to the scene anchor and re-rendered only whe
 light's position, aim or cone changed: a still light costs nothing per frame. A light that
 changed is rendered at `shadow_moving_resolution` (cheaper, softer edges while it moves);
 once it is unchanged its tiles are rendered again at full resolution, one light a frame.
+At the lower resolution a cube map renders only the faces that can hold a point the views
+see (their frusta, `visible_faces`); a face a later view needs is rendered when it is needed.
+Full-resolution tiles are always whole: only those serve the illuminance map.
 """
 
 from __future__ import annotations
@@ -47,6 +50,27 @@ SHADOW_SPOT, SHADOW_CUBE, SHADOW_PARABOLOID = 1, 2, 3
 SHADOW_NEAR_RATIO = 1e-3
 # the spot's map covers its outer cone plus this margin, so the cone edge is never clamped
 SPOT_MARGIN_DEG = 2.0
+# a cube face counts as seen when a frustum reaches within this slope of it (the receivers'
+# normal offset and the 2×2 filter reach a little past a face's edge)
+FACE_MARGIN = 0.02
+
+
+def visible_faces(
+    light_position: NDArray[np.float64], frusta: list[NDArray[np.float64]]
+) -> set[int]:
+    """The cube faces (CUBE_FACES order) of a light at `light_position` that can hold a point
+    inside one of `frusta` ((8, 3) corners each, world metres): a face is left out only when
+    every corner of every frustum lies outside one of its four side planes."""
+    faces = set()
+    for k, (f, r, u) in enumerate(CUBE_FACES):
+        fw, rt, up = np.array(f, float), np.array(r, float), np.array(u, float)
+        for corners in frusta:
+            v = corners - light_position
+            reach = (1.0 + FACE_MARGIN) * (v @ fw)
+            if all(((sign * (v @ axis)) <= reach).any() for axis in (rt, up) for sign in (1, -1)):
+                faces.add(k)
+                break
+    return faces
 
 
 @dataclass(frozen=True)
@@ -138,8 +162,12 @@ class ShadowAtlas:
             float(self.rows * self.res),
         )
 
-    def update(self, lights: list[AnyLight]) -> dict[str, ShadowSlot]:
-        """Slots for every shadow-casting light, re-rendering only lights that changed."""
+    def update(
+        self, lights: list[AnyLight], frusta: list[NDArray[np.float64]] | None = None
+    ) -> dict[str, ShadowSlot]:
+        """Slots for every shadow-casting light, re-rendering only lights that changed.
+        `frusta` ((8, 3) world corners of each view's frustum): cube maps at the moving
+        resolution render only the faces these can see (None: every face)."""
         need = sum(self._tiles(light) for light in lights)
         if need == 0:
             return {}
@@ -153,20 +181,30 @@ class ShadowAtlas:
             key = self._key(light)
             n = self._tiles(light)
             held = self._content[tile : tile + n]
+            faces = set(range(n))
+            if moving < full and frusta is not None and n == 6:
+                faces = visible_faces(np.asarray(light.position, dtype=np.float64), frusta)
             if held == [(key, k, full) for k in range(n)]:
                 slots[light.id] = self._slot(light, tile, full)
-            elif held == [(key, k, moving) for k in range(n)]:
+            elif all(held[k] == (key, k, moving) for k in faces) and any(held):
                 # still since last frame: now worth the full resolution — one light a
                 # frame, so that lights stopping together do not make one slow frame
                 if upgraded:
                     slots[light.id] = self._slot(light, tile, moving)
                 else:
-                    slots[light.id] = self._render(light, tile, full)
+                    slots[light.id] = self._render(light, tile, full, set(range(n)))
                     self._content[tile : tile + n] = [(key, k, full) for k in range(n)]
                     upgraded = True
             else:
-                slots[light.id] = self._render(light, tile, moving)
-                self._content[tile : tile + n] = [(key, k, moving) for k in range(n)]
+                # moved (or a view turned to faces not drawn yet): the faces in view
+                todo = {k for k in faces if held[k] != (key, k, moving)}
+                stale = {k for k, h in enumerate(held) if h is None or h[0] != key}
+                slots[light.id] = self._render(light, tile, moving, todo)
+                for k in range(n):
+                    if k in todo:
+                        self._content[tile + k] = (key, k, moving)
+                    elif k in stale:
+                        self._content[tile + k] = None
             tile += n
         return slots
 
@@ -195,7 +233,10 @@ class ShadowAtlas:
         corners = box_corners(*self.gpu.bbox)
         return float(np.linalg.norm(corners - lp, axis=1).max()) * 1.01 + 1e-6
 
-    def _render(self, light: AnyLight, first_tile: int, resolution: int) -> ShadowSlot:
+    def _render(
+        self, light: AnyLight, first_tile: int, resolution: int, faces: set[int]
+    ) -> ShadowSlot:
+        """Render the tiles `faces` (indices among the light's tiles) of `light`."""
         anchor = self.gpu.anchor
         lp = np.asarray(light.position, dtype=np.float64)
         basis = photometric_frame(light.direction, light.roll)
@@ -223,6 +264,8 @@ class ShadowAtlas:
             prog["u_light"].value = tuple(rel.astype(np.float32))
             prog["u_far"].value = far
         for k, (rows, proj) in enumerate(views):
+            if k not in faces:
+                continue
             t = first_tile + k
             vp = ((t % self.cols) * self.res, (t // self.cols) * self.res, resolution, resolution)
             self.fbo.viewport = vp
