@@ -360,6 +360,35 @@ def test_shadow_acne_and_leaks_at_1_cm_and_100_m(
     assert_agrees(run_both(gl, scene, LightingState(lights=(light,)), poses=[cam]), 0.99)
 
 
+def test_near_plane_moves_out_without_clipping_what_is_in_view(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """The near plane goes as far as the nearest geometry allows (depth precision): far
+    from everything it reaches NEAR_MAX; 2 cm from a wall it stays short of the wall, and
+    every pixel still sees the wall."""
+    from andon.engine.gl.cameras import NEAR_MAX, TriangleBounds, depth_range
+
+    wall_v, wall_f = plane(4.0)
+    scene = make_bundle({"wall.ply": (wall_v, wall_f)})
+    bundle = load_bundle(scene)
+    corners = np.asarray(bundle.surface.vertices)[np.asarray(bundle.surface.faces)]
+    bounds = TriangleBounds.of(corners)
+    bbox = (corners.reshape(-1, 3).min(0), corners.reshape(-1, 3).max(0))
+    far_pose = look_at([0.0, 0.0, 3.0], [0.0, 0.0, 0.0], up=[0.0, 1.0, 0.0])
+    near_pose = look_at([0.3, 0.2, 0.02], [0.3, 0.2, 0.0], up=[0.0, 1.0, 0.0])
+    img = np.full((INTR.height, INTR.width, 3), 90, np.uint8)
+    assert depth_range(bbox, [View(img, INTR, far_pose)], bounds)[0] == NEAR_MAX
+    close = View(img, INTR, near_pose)
+    near, _ = depth_range(bbox, [close], bounds)
+    assert 1e-4 < near < 0.02
+    state = LightingState(lights=(PointLight(id="p", position=(0.3, 0.2, 0.5), intensity=5.0),))
+    with GlEngine(bundle, context=gl) as engine:
+        out = engine.relight([close], state)[0]
+        assert (engine.gbuffer()[0][..., 3] == 1.0).all()  # the wall in every pixel
+    ref = ReferenceRelighter(bundle)
+    assert_agrees([(out, compare(out, ref.relight([close], state)[0], close, state, ref), close)])
+
+
 def test_scene_10_km_from_origin_agrees(gl: GlContext, make_bundle: BundleMaker) -> None:
     off = np.array([10_000.0, -10_000.0, 0.0])
     pv, pf = plane(6.0)

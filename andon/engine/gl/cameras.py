@@ -35,14 +35,69 @@ class Camera:
     far: float
 
 
+# the near plane is never set further than this (m): 24-bit depth then resolves 0.03 mm at
+# 5 m, against 15 mm with a fixed 0.1 mm near plane
+NEAR_MAX = 0.05
+
+
+@dataclass(frozen=True)
+class TriangleBounds:
+    """What bounds each triangle's distance from below (world metres): its bounding sphere
+    (centres, radii) and its plane (unit normals, offsets n·x)."""
+
+    centres: NDArray[np.float64]
+    radii: NDArray[np.float64]
+    normals: NDArray[np.float64]
+    offsets: NDArray[np.float64]
+
+    @staticmethod
+    def of(corners: NDArray[np.float64]) -> TriangleBounds:
+        """Bounds of triangles given as (m, 3, 3) world corners."""
+        c = corners.mean(axis=1)
+        r = np.linalg.norm(corners - c[:, None], axis=2).max(axis=1)
+        n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        n = np.where(length > 0, n / np.maximum(length, 1e-300), 0.0)  # no plane: sphere only
+        return TriangleBounds(c, r, n, np.einsum("ij,ij->i", n, corners[:, 0]))
+
+    def min_distance(self, p: NDArray[np.float64]) -> float:
+        """A lower bound of the distance from `p` to the nearest triangle (m)."""
+        plane = np.abs(self.normals @ p - self.offsets)
+        sphere = np.linalg.norm(self.centres - p, axis=1) - self.radii
+        return float(np.maximum(plane, sphere).min(initial=np.inf))
+
+
 def depth_range(
-    bbox: tuple[NDArray[np.float64], NDArray[np.float64]], views: Sequence[View]
+    bbox: tuple[NDArray[np.float64], NDArray[np.float64]],
+    views: Sequence[View],
+    bounds: TriangleBounds | None = None,
+    spheres: Sequence[tuple[NDArray[np.float64], float]] = (),
 ) -> tuple[float, float]:
-    """Near and far planes (m) that hold the whole scene `bbox` for every view."""
+    """Near and far planes (m) that hold the whole scene `bbox` for every view. With the
+    scene's triangle `bounds` (and the emitter shells, `spheres` of centre and radius),
+    the near plane is as far as it can be without clipping anything inside a view's field
+    (up to NEAR_MAX), for depth precision."""
     corners = box_corners(*bbox)
     far = max(float(np.linalg.norm(corners - v.pose.position, axis=1).max()) for v in views)
     far = far * 1.05 + 1.0
-    return max(far * 1e-6, 1e-4), far
+    floor = max(far * 1e-6, 1e-4)
+    if bounds is None:
+        return floor, far
+    near = NEAR_MAX
+    for v in views:
+        intr = v.intrinsics
+        # a point at distance d inside the field of view is at depth ≥ d · cos(corner angle)
+        half = np.hypot(
+            max(intr.cx, intr.width - intr.cx) / intr.fx,
+            max(intr.cy, intr.height - intr.cy) / intr.fy,
+        )
+        cos_corner = 1.0 / math.sqrt(1.0 + half * half)
+        eye = np.asarray(v.pose.position, dtype=np.float64)
+        d = bounds.min_distance(eye)
+        for centre, radius in spheres:
+            d = min(d, float(np.linalg.norm(eye - centre)) - radius)
+        near = min(near, 0.5 * d * cos_corner)
+    return max(near, floor), far
 
 
 def frustum_corners(cam: Camera) -> NDArray[np.float64]:
@@ -63,10 +118,14 @@ def frame_cameras(
     origin: NDArray[np.float64],
     anchor: NDArray[np.float64],
     bbox: tuple[NDArray[np.float64], NDArray[np.float64]],
+    bounds: TriangleBounds | None = None,
+    spheres: Sequence[tuple[NDArray[np.float64], float]] = (),
 ) -> list[Camera]:
-    """Each view's matrices for a frame whose origin is `origin` (world, m)."""
+    """Each view's matrices for a frame whose origin is `origin` (world, m); `bounds`
+    and `spheres` (the scene's triangles, the shells) let the near plane move out for
+    depth precision (`depth_range`)."""
     anchor_rel = anchor - origin
-    near, far = depth_range(bbox, views)
+    near, far = depth_range(bbox, views, bounds, spheres)
     translate = np.eye(4)
     translate[:3, 3] = anchor_rel
     out = []

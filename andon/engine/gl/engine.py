@@ -476,7 +476,12 @@ class GlEngine:
         stats.lights_used = len(lights)
         emitters = [x for x in lights if isinstance(x, Emitter)]
         shells = [x for x in state.lights if isinstance(x, Emitter) and x.enabled]
-        cameras = frame_cameras(views, origin, self.gpu.anchor, self.gpu.bbox)
+        spheres = [
+            (np.asarray(e.position, dtype=np.float64), 1.01 * e.shell_radius) for e in shells
+        ]
+        cameras = frame_cameras(
+            views, origin, self.gpu.anchor, self.gpu.bbox, self.gpu.triangle_bounds, spheres
+        )
         footprints = [shell_rect(cam, shells) for cam in cameras]  # shells' pixels per view
         glare = state.glare.strength > 0 and any(fp is not None for fp in footprints)
         stats.glare = glare

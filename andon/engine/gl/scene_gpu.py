@@ -16,6 +16,7 @@ from numpy.typing import NDArray
 
 from andon.engine.bundle import Geometry, SceneBundle
 from andon.engine.errors import InputError
+from andon.engine.gl.cameras import TriangleBounds
 from andon.engine.lightmap import triangle_atlas
 from andon.engine.response import LinearResponse, PowerResponse, TableResponse
 
@@ -138,6 +139,8 @@ class SceneGpu:
             self.only_tables[key] = key[1] and bool(all_table[mats].all())
         self._objects: list[Any] = []
         self.rows = rows  # (n_vertices, 11) float32, as in `vbo`
+        world = rows[:, :3].astype(np.float64).reshape(-1, 3, 3) + self.anchor
+        self.triangle_bounds = TriangleBounds.of(world)
         self.vbo = self._keep(ctx.buffer(rows.tobytes()))
         self.n_vertices = len(rows)
         # the triangles in the opposite order (vertex order within each kept)
