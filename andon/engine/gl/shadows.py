@@ -181,12 +181,14 @@ class ShadowAtlas:
             key = self._key(light)
             n = self._tiles(light)
             held = self._content[tile : tile + n]
+            if held == [(key, k, full) for k in range(n)]:
+                slots[light.id] = self._slot(light, tile, full)
+                tile += n
+                continue
             faces = set(range(n))
             if moving < full and frusta is not None and n == 6:
                 faces = visible_faces(np.asarray(light.position, dtype=np.float64), frusta)
-            if held == [(key, k, full) for k in range(n)]:
-                slots[light.id] = self._slot(light, tile, full)
-            elif all(held[k] == (key, k, moving) for k in faces) and any(held):
+            if all(held[k] == (key, k, moving) for k in faces) and any(held):
                 # still since last frame: now worth the full resolution — one light a
                 # frame, so that lights stopping together do not make one slow frame
                 if upgraded:
