@@ -195,6 +195,46 @@ def test_table_and_power_materials_agree(gl: GlContext, make_bundle: BundleMaker
     assert_agrees(run_both(gl, scene, state, image=image))
 
 
+def test_tables_of_few_knots_are_compiled_in_exactly(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """A material whose channels are all tables of few knots is drawn with its curves as
+    constants: the expression equals the curve (float64) at and between its knots, and the
+    frame agrees with the reference with the constants and with the lookup tables alike."""
+    from andon.engine.gl.scene_gpu import _closed_table_defines
+    from andon.engine.response import TableResponse
+
+    chans = (
+        TableResponse(lux=[5, 20, 50, 120, 400], code=[3, 60, 110, 180, 250]),
+        TableResponse(lux=[0, 30, 90], code=[10, 100, 230]),
+        TableResponse(lux=[10, 40, 80, 200], code=[0, 50, 50, 200]),  # dead zone, flat run
+    )
+    defines = _closed_table_defines(chans)
+    assert defines is not None
+    e = np.concatenate([np.linspace(-5.0, 600.0, 2001), [5, 20, 50, 120, 400, 30, 90]])
+    for k, ch in enumerate(chans):
+        expr = defines[f"TABLE_F{k}(e)"].replace("clamp", "np.clip")
+        np.testing.assert_allclose(eval(expr, {"np": np, "e": e}), ch.forward(e), atol=1e-9)
+    many = TableResponse(lux=list(np.linspace(0.0, 400.0, 40)), code=list(np.linspace(0, 250, 40)))
+    assert _closed_table_defines((many, many, many)) is None  # keeps its lookup table
+
+    docs = [c.model_dump() for c in chans]
+    mats = [
+        {"id": "m", "response": {"r": docs[0], "g": docs[1], "b": docs[2]}},
+        {"id": "bg", "response": {"r": docs[1], "g": docs[2], "b": docs[0]}},
+    ]
+    scene = make_bundle({"floor.ply": plane(3.0)}, materials=mats)
+    state = LightingState(
+        lights=(PointLight(id="p", position=(0, 0, 0.8), intensity=40.0),), tone=(0.4, 0.4, 0.4)
+    )
+    image = np.random.default_rng(4).integers(0, 256, (INTR.height, INTR.width, 3), np.uint8)
+    for closed in (True, False):
+        settings = GpuSettings(closed_tables=closed)
+        with GlEngine(load_bundle(scene), settings, context=gl) as engine:
+            assert any(m >= 0 for _, _, m in engine.gpu.draws) == closed
+        assert_agrees(run_both(gl, scene, state, settings=settings, image=image))
+
+
 def test_emitter_shell_and_glare_agree(gl: GlContext, make_bundle: BundleMaker) -> None:
     mats = [linear_material("m"), linear_material("bg"), linear_material("emitter", 0.02)]
     scene = make_bundle({"floor.ply": plane(6.0)}, materials=mats)

@@ -61,8 +61,9 @@ FULL_ROWS = (
     ),
     Row("moving lights' shadows at 256, moving", {"shadow_moving_resolution": 256}, moving=True),
     Row("shadows dual-paraboloid, moving", {"shadow_kind": "paraboloid"}, moving=True),
-    Row("LUT 256", {"lut_size": 256}),
-    Row("LUT 4096", {"lut_size": 4096}),
+    Row("tables through LUT 1024 (not compiled in)", {"closed_tables": False}),
+    Row("tables through LUT 256", {"lut_size": 256, "closed_tables": False}),
+    Row("tables through LUT 4096", {"lut_size": 4096, "closed_tables": False}),
     Row("glare exact (full resolution)", {"glare_max_sigma": 1e9}),
     Row("glare pyramid, sigma <= 1.5 px per level", {"glare_max_sigma": 1.5}),
     Row("half-float buffers", {"half_float": True}),
@@ -70,8 +71,11 @@ FULL_ROWS = (
     Row("CG objects lit per pixel (no CG map), still", {"cg_map": False}),
     Row("default, lights moving 6 frames then still 6", {}, cycle=6),
 )
-LARGE_ROWS = (FULL_ROWS[0], FULL_ROWS[1], FULL_ROWS[2])
-QUICK_ROWS = (FULL_ROWS[0], FULL_ROWS[1], FULL_ROWS[2], FULL_ROWS[3], FULL_ROWS[14])
+LARGE_ROWS = FULL_ROWS[:3]
+QUICK_ROWS = (
+    *FULL_ROWS[:4],
+    next(r for r in FULL_ROWS if r.config == "glare exact (full resolution)"),
+)
 
 
 def moving_state(base: LightingState, k: int) -> LightingState:

@@ -97,9 +97,12 @@ class ForwardPath:
         groups: list[Draw] = []
         reversed_groups: list[Draw] = []
         n = self.gpu.n_vertices
-        for (layer, table), (first, count) in self.gpu.draws.items():
+        for key, (first, count) in self.gpu.draws.items():
+            layer, table, closed = key
             d = dict(base, LAYER=layer, HAS_TABLE=table)
-            d["ONLY_TABLES"] = self.gpu.only_tables[(layer, table)]
+            d["ONLY_TABLES"] = self.gpu.only_tables[key]
+            if closed >= 0:  # one material whose tables are compiled in
+                d.update(self.gpu.closed_table(closed))
             prog, vao, rev = self._program("forward.glsl", d)
             groups.append((prog, vao, first, count))
             reversed_groups.append((prog, rev, n - first - count, count))

@@ -37,6 +37,7 @@ class GpuSettings:
     shadow_view_faces: bool = True  # moving lights' cube maps: only the faces in view
     glare_max_sigma: float = 3.0  # px at the blurred level; larger σ blurs a downsampled layer
     half_float: bool = False
+    closed_tables: bool = True  # tables of few knots compiled in as constants (exact)
     cull: bool = True
     paraboloid_edge: float = 0.15  # m, tessellation of the geometry for paraboloid maps
     illum_map: bool = True  # serve still lights from the illuminance map (illum_map.py)
@@ -62,6 +63,30 @@ def _unindexed(geom: Geometry, layer: float, anchor: NDArray[np.float64]) -> NDA
         ]
     )
     return np.hstack([pos, nrm, uv, ids]).astype(np.float32)
+
+
+# a table with more knots than this keeps its lookup table (the closed form costs a clamp
+# and a multiply-add per knot and pixel)
+CLOSED_TABLE_KNOTS = 32
+
+
+def _closed_table_defines(channels: tuple[Any, ...]) -> dict[str, str] | None:
+    """TABLE_F0..2 (response.glsl): each channel's piecewise-linear curve through its knots
+    (`TableResponse.knots`, extrapolations included) as y0 + Σ s_i · clamp(E − x_i, 0, w_i),
+    float literals; None when a channel has too many knots."""
+    out: dict[str, str] = {}
+    for k, ch in enumerate(channels):
+        x, y = ch.knots()
+        if len(x) > CLOSED_TABLE_KNOTS:
+            return None
+        terms = [repr(float(y[0]))]
+        for i in range(len(x) - 1):
+            w = float(x[i + 1] - x[i])
+            s = float(y[i + 1] - y[i]) / w
+            if s != 0.0:
+                terms.append(f"{s!r} * clamp((e) - {float(x[i])!r}, 0.0, {w!r})")
+        out[f"TABLE_F{k}(e)"] = "(" + " + ".join(terms) + ")"
+    return out
 
 
 def tessellate(vertices: NDArray[np.float64], max_edge: float) -> NDArray[np.float64]:
@@ -116,24 +141,35 @@ class SceneGpu:
                 self.cg_atlas_size = None
             else:
                 rows[cg, 6:8] = uv.reshape(-1, 2)
-        # triangles grouped by (layer, table material) so the forward path can draw each
-        # group with its own shader variant (table lookups only where a table model is)
+        # triangles grouped by (layer, table material, closed table) so the forward path can
+        # draw each group with its own shader variant: table lookups only where a table
+        # model is, and a material whose channels are all tables of few knots in a group of
+        # its own, with its curves compiled in as constants (no lookups at all)
         table_channels: NDArray[np.bool_] = np.array(
             [[isinstance(ch, TableResponse) for ch in m.response.channels] for m in scene.materials]
         ).reshape(-1, 3)
         table_mat: NDArray[np.bool_] = np.any(table_channels, axis=1)
         all_table: NDArray[np.bool_] = np.all(table_channels, axis=1)
         self._table_materials = table_mat
-        group = rows[::3, 8] * 2 + table_mat[rows[::3, 9].astype(int)]
-        order = np.argsort(group, kind="stable")
+        self._closed: dict[int, dict[str, str]] = {}
+        for m, mat in enumerate(scene.materials):
+            if all_table[m] and settings.closed_tables:
+                closed = _closed_table_defines(mat.response.channels)
+                if closed is not None:
+                    self._closed[m] = closed
+        mat_of = rows[::3, 9].astype(int)
+        closed_of = np.array([m if m in self._closed else -1 for m in mat_of])
+        group = np.stack([rows[::3, 8], table_mat[mat_of], closed_of], axis=1)
+        order = np.lexsort((group[:, 2], group[:, 1], group[:, 0]))
         rows = rows.reshape(-1, 3, rows.shape[1])[order].reshape(-1, rows.shape[1])
         group = group[order]
-        self.draws: dict[tuple[int, bool], tuple[int, int]] = {}
+        # (layer, table materials, the closed-table material or -1) -> (first vertex, count)
+        self.draws: dict[tuple[int, bool, int], tuple[int, int]] = {}
         # groups of table materials whose every channel is a table need no closed forms
-        self.only_tables: dict[tuple[int, bool], bool] = {}
-        for g in np.unique(group):
-            idx = np.flatnonzero(group == g)
-            key = (int(g // 2), bool(g % 2))
+        self.only_tables: dict[tuple[int, bool, int], bool] = {}
+        for g in np.unique(group, axis=0):
+            idx = np.flatnonzero((group == g).all(axis=1))
+            key = (int(g[0]), bool(g[1]), int(g[2]))
             self.draws[key] = (3 * int(idx[0]), 3 * len(idx))
             mats = np.unique(rows[3 * idx, 9].astype(int))
             self.only_tables[key] = key[1] and bool(all_table[mats].all())
@@ -220,11 +256,15 @@ class SceneGpu:
     def layer_range(self, layer: int) -> tuple[int, int]:
         """(first vertex, count) of the triangles of `layer` (1 surface, 2 CG): the draw
         groups are ordered by layer, so each layer's are contiguous."""
-        spans = [span for (lay, _), span in self.draws.items() if lay == layer]
+        spans = [span for (lay, _, _), span in self.draws.items() if lay == layer]
         if not spans:
             return 0, 0
         first = min(f for f, _ in spans)
         return first, sum(c for _, c in spans)
+
+    def closed_table(self, material: int) -> dict[str, str]:
+        """The shader defines of a material's curves in closed form (response.glsl)."""
+        return self._closed[material]
 
     @property
     def has_table(self) -> bool:

@@ -71,8 +71,14 @@ float curve_inverse(vec4 a, vec4 b, float c) {
 }
 
 vec3 forward3(Curves m, vec3 e) {
+#if defined TABLE_F0
+    // a draw of one material whose channels are tables of few knots: its curves compiled in
+    // (scene_gpu.py), exactly piecewise linear, no lookup
+    return vec3(TABLE_F0(e.r), TABLE_F1(e.g), TABLE_F2(e.b));
+#else
     return vec3(curve_forward(m.a[0], m.b[0], e.r), curve_forward(m.a[1], m.b[1], e.g),
                 curve_forward(m.a[2], m.b[2], e.b));
+#endif
 }
 
 vec3 inverse3(Curves m, vec3 c) {
