@@ -65,6 +65,9 @@ def _unindexed(geom: Geometry, layer: float, anchor: NDArray[np.float64]) -> NDA
     return np.hstack([pos, nrm, uv, ids]).astype(np.float32)
 
 
+# the largest CG atlas side (texels): a 2048² float map is 64 MiB per cached light
+CG_ATLAS_MAX = 2048
+
 # a table with more knots than this keeps its lookup table (the closed form costs a clamp
 # and a multiply-add per knot and pixel)
 CLOSED_TABLE_KNOTS = 32
@@ -133,14 +136,16 @@ class SceneGpu:
         self.cg_atlas_size: tuple[int, int] | None = None  # (width, height) texels
         if bundle.cg is not None and settings.cg_map:
             cg = rows[:, 8] == LAYER_CG
-            try:
-                uv, self.cg_atlas_size = triangle_atlas(
-                    rows[cg, :3].astype(np.float64).reshape(-1, 3, 3), settings.cg_map_texel
-                )
-            except ValueError:  # too many or too large triangles: CG lit per pixel only
-                self.cg_atlas_size = None
-            else:
+            corners = rows[cg, :3].astype(np.float64).reshape(-1, 3, 3)
+            # each cached light holds a map of this size: coarser texels before a map over
+            # CG_ATLAS_MAX texels a side; too many triangles even so: CG lit per pixel only
+            for texel in settings.cg_map_texel * 2.0 ** np.arange(4):
+                try:
+                    uv, self.cg_atlas_size = triangle_atlas(corners, texel, max_size=CG_ATLAS_MAX)
+                except ValueError:
+                    continue
                 rows[cg, 6:8] = uv.reshape(-1, 2)
+                break
         # triangles grouped by (layer, table material, closed table) so the forward path can
         # draw each group with its own shader variant: table lookups only where a table
         # model is, and a material whose channels are all tables of few knots in a group of
