@@ -365,10 +365,9 @@ class GlEngine:
             count = prev[1] + 1 if prev is not None and prev[0] == key else 1
             still[light.id] = (key, count)
         self._still = still
-        # a map is kept while its light and the resolution of its shadow tiles stay the same
-        # (tiles of a light that just stopped may reach full resolution a frame later)
-        # only whole tiles serve the maps: those at full resolution (moving ones may hold
-        # just the cube faces in view)
+        # a map is kept while its light and its shadow tiles stay the same; only whole tiles
+        # serve the maps: those at full resolution (a light that just stopped reaches them a
+        # frame or more later; moving tiles may hold just the cube faces in view)
         ready = [
             (i, (k, shadow_slots[i].resolution if i in shadow_slots else 0))
             for i, (k, c) in still.items()
