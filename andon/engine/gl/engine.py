@@ -244,6 +244,10 @@ class GlEngine:
                 t["composite_fbo"] = ctx.framebuffer([t["final"]])
                 if forward:
                     t["layer_fbo"] = ctx.framebuffer([t["layer"]], t["depth"])
+                    # the shells' draw writes 8-bit and unclipped codes and the glare layer
+                    t["shell_fbo"] = ctx.framebuffer(
+                        [t["final"], t["relit"], t["layer"]], t["depth"]
+                    )
                 else:
                     t["relit_fbo"] = ctx.framebuffer([t["relit"], t["layer"]])
             # a forward glare frame writes the unclipped codes beside the 8-bit ones
@@ -537,15 +541,23 @@ class GlEngine:
             )
             for prog in programs.all():
                 self._apply(prog, uniforms)
+            sigma = sigma_pixels(state.glare.sigma, views[0].intrinsics)
+            if glare:
+                # the shading pass writes the shells' codes into the cleared glare layer
+                inner, outer = self.forward.glare_rects(footprints, sigma, w, h)
+                self.forward.clear_layer(t["layer_fbo"], outer)
             self.forward.shade(
-                programs, cameras, slot_lights, t["final_fbo"], w, h, first_pass=True
+                programs,
+                cameras,
+                slot_lights,
+                t["final_fbo"],
+                w,
+                h,
+                shell_fbo=t["shell_fbo"] if glare else None,
             )
             t4 = self._sync()
             if glare:
-                sigma = sigma_pixels(state.glare.sigma, views[0].intrinsics)
-                self.forward.glare(
-                    programs, cameras, slot_lights, footprints, t, sigma, state.glare.strength, w, h
-                )
+                self.forward.glare(inner, outer, t, sigma, state.glare.strength, w)
         else:
             self._render_gbuffer(cameras, slot_lights, t, w, h)
             t3 = self._sync()
@@ -688,6 +700,7 @@ class GlEngine:
         for tgt in self._targets.values():
             for name in (  # framebuffers before what they hold
                 "final_fbo",
+                "shell_fbo",
                 "depth_fbo",
                 "composite_fbo",
                 "layer_fbo",

@@ -145,91 +145,81 @@ class ForwardPath:
         fbo: Any,
         w: int,
         h: int,
-        rects: Sequence[Rect | None] | None = None,
-        codes: bool = False,
-        shells_only: bool = False,
-        first_pass: bool = False,
+        shell_fbo: Any = None,
     ) -> None:
-        """Shade every visible pixel into `fbo` (8-bit, or unclipped codes with `codes`;
-        programs with RELIT_OUT also write unclipped codes to a second attachment),
-        only inside each view's `rects` entry (x, y, w, h in the side-by-side frame) when
-        given, only the shells with `shells_only`. The depth pre-pass must have run, and
-        the `first_pass` after it adds the shells' depth."""
+        """Shade every visible pixel into `fbo` (8-bit; programs with RELIT_OUT also write
+        the unclipped codes to a second attachment) after the depth pre-pass; the shells
+        add their own depth, and are drawn into `shell_fbo` when given (a glare frame's
+        8-bit, unclipped and glare-layer targets)."""
         ctx = self.ctx
-        scale = 1.0 if codes else 1.0 / 255.0
         for prog in programs.all():
-            prog["u_output_scale"].value = scale
+            prog["u_output_scale"].value = 1.0 / 255.0
         fbo.depth_mask = False
         fbo.use()
         ctx.enable(ctx.DEPTH_TEST)
         ctx.depth_func = "=="
         for i, cam in enumerate(cameras):
-            rect = None if rects is None else rects[i]
-            if rects is not None and rect is None:
-                continue
             fbo.viewport = (i * w, 0, w, h)
-            fbo.scissor = rect
             inv_exposure = 1.0 / cam.view.exposure
-            if not shells_only:
-                for prog, vao, first, count in programs.reversed_groups:
-                    geometry_uniforms(prog, cam)
-                    if "u_inv_exposure" in prog:  # CG objects do not read the capture
-                        prog["u_inv_exposure"].value = inv_exposure
-                    vao.render(first=first, vertices=count)
-            # shells are not in the pre-pass: the first pass writes their depth over what
-            # they hide; later passes (glare) find it there and test for equality
-            if first_pass:
-                ctx.depth_func = "<"
-                fbo.depth_mask = True
-                fbo.use()
+            for prog, vao, first, count in programs.reversed_groups:
+                geometry_uniforms(prog, cam)
+                if "u_inv_exposure" in prog:  # CG objects do not read the capture
+                    prog["u_inv_exposure"].value = inv_exposure
+                vao.render(first=first, vertices=count)
+            # shells are not in the pre-pass: they write their depth over what they hide
+            target = fbo if shell_fbo is None else shell_fbo
+            ctx.depth_func = "<"
+            target.depth_mask = True
+            target.use()
+            target.viewport = (i * w, 0, w, h)
             draw_shells(*programs.shell, cam, slot_lights, self.material_index)
-            if first_pass:
-                fbo.depth_mask = False
-                fbo.use()
-                ctx.depth_func = "=="
-            if not shells_only:
-                programs.background[0]["u_inv_exposure"].value = inv_exposure
-                programs.background[1].render(vertices=3)
-        fbo.scissor = None
+            target.depth_mask = False
+            fbo.use()
+            fbo.viewport = (i * w, 0, w, h)
+            ctx.depth_func = "=="
+            programs.background[0]["u_inv_exposure"].value = inv_exposure
+            programs.background[1].render(vertices=3)
         fbo.depth_mask = True
         ctx.depth_func = "<"
 
-    def glare(
-        self,
-        programs: ForwardPrograms,
-        cameras: Sequence[Camera],
-        slot_lights: Sequence[AnyLight],
-        footprints: Sequence[Rect | None],
-        targets: dict[str, Any],
-        sigma_px: tuple[float, float],
-        strength: float,
-        w: int,
-        h: int,
-    ) -> None:
-        """Glare around the emitters only: the blur has a finite support, so outside each
-        shell's screen rectangle grown by that support the glare is exactly zero and the
-        8-bit frame already written stays. Inside, the glare layer (shells only) is shaded
-        again into a float target, blurred and added to the unclipped codes that the first
-        pass wrote beside the 8-bit ones (`targets["relit"]`).
-        `footprints`: each view's `shell_rect` (cameras.py), None where no shell is in view."""
+    def glare_rects(
+        self, footprints: Sequence[Rect | None], sigma_px: tuple[float, float], w: int, h: int
+    ) -> tuple[list[Rect | None], list[Rect | None]]:
+        """(inner, outer) rectangles of each view (x, y, w, h in the side-by-side frame,
+        None where no shell is in view): the blur has a finite support, so outside each
+        shell's screen rectangle grown by it (inner) the glare is exactly zero, and the
+        glare of the inner one reads the layer only inside the outer one.
+        `footprints`: each view's `shell_rect` (cameras.py)."""
         support, align = self.glare_pass.support(sigma_px, w, h)
         inner: list[Rect | None] = []
         outer: list[Rect | None] = []
         for i, fp in enumerate(footprints):
             inner.append(None if fp is None else grow_rect(fp, support, i * w, w, h, 1))
             outer.append(None if fp is None else grow_rect(fp, 2 * support, i * w, w, h, align))
-        if all(r is None for r in inner):
-            return
-        # the glare layer: zero in the outer rectangles but for the shells' relit codes
-        layer_fbo = targets["layer_fbo"]
+        return inner, outer
+
+    def clear_layer(self, layer_fbo: Any, outer: Sequence[Rect | None]) -> None:
+        """Zero the glare layer in the outer rectangles (before the shading pass, whose
+        shells write their codes into it)."""
         layer_fbo.depth_mask = False  # clear() would clear the shared depth buffer too
         layer_fbo.use()
         for r in outer:
             if r is not None:
                 layer_fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=r)
-        self.shade(
-            programs, cameras, slot_lights, layer_fbo, w, h, outer, codes=True, shells_only=True
-        )
+
+    def glare(
+        self,
+        inner: Sequence[Rect | None],
+        outer: Sequence[Rect | None],
+        targets: dict[str, Any],
+        sigma_px: tuple[float, float],
+        strength: float,
+        w: int,
+    ) -> None:
+        """Glare around the emitters only (`glare_rects`): outside the inner rectangles the
+        8-bit frame the shading pass wrote stays; inside, the glare layer (the shells'
+        codes, written by the shading pass into the cleared outer rectangles) is blurred
+        and added to the unclipped codes the pass wrote beside the 8-bit ones."""
         self.ctx.disable(self.ctx.DEPTH_TEST)
         self.glare_pass.run(
             targets["relit"],

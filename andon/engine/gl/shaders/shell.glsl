@@ -33,6 +33,7 @@ uniform float u_output_scale;
 layout(location = 0) out vec4 o_color;
 #if defined RELIT_OUT
 layout(location = 1) out vec4 o_relit;
+layout(location = 2) out vec4 o_layer;  // the glare layer: the shells' own codes
 #endif
 #else
 layout(location = 0) out vec4 g_position;
@@ -60,6 +61,7 @@ void main() {
     o_color = vec4(relit * u_output_scale, 1.0);
 #if defined RELIT_OUT
     o_relit = vec4(relit, 1.0);
+    o_layer = vec4(relit, 1.0);
 #endif
 #else
     g_position = vec4(p, 3.0);
