@@ -65,8 +65,8 @@ def _unindexed(geom: Geometry, layer: float, anchor: NDArray[np.float64]) -> NDA
     return np.hstack([pos, nrm, uv, ids]).astype(np.float32)
 
 
-# the largest CG atlas side (texels): a 2048² float map is 64 MiB per cached light
-CG_ATLAS_MAX = 2048
+# the largest CG atlas side (texels): a 1024² float map is 16 MiB per cached light
+CG_ATLAS_MAX = 1024
 
 # a table with more knots than this keeps its lookup table (the closed form costs a clamp
 # and a multiply-add per knot and pixel)
