@@ -44,6 +44,27 @@ class Texels:
     barycentric: NDArray[np.float64]
 
 
+def barycentric_2d(
+    a: NDArray[np.float64], b: NDArray[np.float64], c: NDArray[np.float64], p: NDArray[np.float64]
+) -> NDArray[np.float64]:
+    """Weights (..., 3) of the corners a, b, c (..., 2) at points p (..., 2), all
+    broadcast together; not clipped (a point outside has a negative weight); NaN where the
+    triangle has no area."""
+    det = (b[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1]) - (c[..., 0] - a[..., 0]) * (
+        b[..., 1] - a[..., 1]
+    )
+    det = np.where(det != 0.0, det, np.nan)
+    w1 = (
+        (p[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1])
+        - (c[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1])
+    ) / det
+    w2 = (
+        (b[..., 0] - a[..., 0]) * (p[..., 1] - a[..., 1])
+        - (p[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
+    ) / det
+    return np.stack([1.0 - w1 - w2, w1, w2], axis=-1)
+
+
 def rasterize_texels(uv: NDArray[np.float64], width: int, height: int) -> Texels:
     """Texel centres covered by each triangle of the atlas uv (m, 3, 2); a texel covered by
     several (chart borders) keeps the first."""
@@ -61,15 +82,13 @@ def rasterize_texels(uv: NDArray[np.float64], width: int, height: int) -> Texels
         det = (b[0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (b[1] - a[1])
         if abs(det) < 1e-12:  # a chart triangle of no area in uv covers no texel
             continue
-        w1 = ((p[:, 0] - a[0]) * (c[1] - a[1]) - (c[0] - a[0]) * (p[:, 1] - a[1])) / det
-        w2 = ((b[0] - a[0]) * (p[:, 1] - a[1]) - (p[:, 0] - a[0]) * (b[1] - a[1])) / det
-        w0 = 1.0 - w1 - w2
-        inside = (w0 >= -1e-9) & (w1 >= -1e-9) & (w2 >= -1e-9)
+        w = barycentric_2d(a, b, c, p)
+        inside = (w >= -1e-9).all(axis=1)
         r = ys.ravel()[inside]
         q = xs.ravel()[inside]
         free = owner[r, q] < 0
         owner[r[free], q[free]] = f
-        bary[r[free], q[free]] = np.stack([w0, w1, w2], axis=-1)[inside][free]
+        bary[r[free], q[free]] = w[inside][free]
     rows, cols = np.nonzero(owner >= 0)
     return Texels(rows, cols, owner[rows, cols], np.clip(bary[rows, cols], 0.0, 1.0))
 

@@ -32,18 +32,17 @@ Draw = tuple[Any, Any, int, int]  # program, vertex array, first vertex (or inde
 
 @dataclass(frozen=True)
 class ForwardPrograms:
-    """The programs of one frame's variant: per triangle group in vertex-buffer order and
-    in reverse (triangles too, over the reversed index buffer), the shells', the
-    background's."""
+    """The programs of one frame's variant: each triangle group's draw, groups and their
+    triangles in reverse vertex-buffer order (over the reversed index buffer, for the
+    equality pass's ties), the shells', the background's."""
 
-    groups: list[Draw]
     reversed_groups: list[Draw]
     shell: tuple[Any, Any]
     background: tuple[Any, Any]
 
     def all(self) -> list[Any]:
         """Every program of the frame's shading passes."""
-        return [d[0] for d in self.groups] + [self.shell[0], self.background[0]]
+        return [d[0] for d in self.reversed_groups] + [self.shell[0], self.background[0]]
 
 
 class ForwardPath:
@@ -63,9 +62,9 @@ class ForwardPath:
         self.material_index = material_index
         self.default_material = default_material
         self.glare_pass = glare
-        self._cache: dict[tuple[Any, ...], tuple[Any, Any, Any]] = {}
+        self._cache: dict[tuple[Any, ...], tuple[Any, Any]] = {}
 
-    def _program(self, name: str, defines: dict[str, Any]) -> tuple[Any, Any, Any]:
+    def _program(self, name: str, defines: dict[str, Any]) -> tuple[Any, Any]:
         key = (name, *sorted(defines.items()))
         if key not in self._cache:
             prog = build_program(self.ctx, name, defines)
@@ -79,14 +78,11 @@ class ForwardPath:
                 layout = [(self.gpu.vbo, "3f 32x", "in_position")]
             else:
                 layout = []
-            # a variant may not read every attribute (CG objects have no lightmap uv)
-            vao = self.ctx.vertex_array(prog, layout, skip_errors=True)
-            rev = None
-            if name == "forward.glsl":
-                rev = self.ctx.vertex_array(
-                    prog, layout, self.gpu.reversed_ibo, 4, skip_errors=True
-                )
-            self._cache[key] = (prog, vao, rev)
+            # a variant may not read every attribute (CG objects have no lightmap uv); the
+            # shading groups draw over the reversed index buffer
+            ibo = self.gpu.reversed_ibo if name == "forward.glsl" else None
+            vao = self.ctx.vertex_array(prog, layout, ibo, 4, skip_errors=True)
+            self._cache[key] = (prog, vao)
         return self._cache[key]
 
     def programs(self, defines: dict[str, Any]) -> ForwardPrograms:
@@ -94,7 +90,6 @@ class ForwardPath:
         base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
         # a glare frame writes the unclipped codes beside the 8-bit ones, for the composite
         base["RELIT_OUT"] = bool(defines.get("GLARE"))
-        groups: list[Draw] = []
         reversed_groups: list[Draw] = []
         n = self.gpu.n_vertices
         for key, (first, count) in self.gpu.draws.items():
@@ -103,11 +98,10 @@ class ForwardPath:
             d["ONLY_TABLES"] = self.gpu.only_tables[key]
             if closed >= 0:  # one material whose tables are compiled in
                 d.update(self.gpu.closed_table(closed))
-            prog, vao, rev = self._program("forward.glsl", d)
-            groups.append((prog, vao, first, count))
-            reversed_groups.append((prog, rev, n - first - count, count))
+            prog, vao = self._program("forward.glsl", d)
+            reversed_groups.append((prog, vao, n - first - count, count))
         reversed_groups.reverse()
-        shell = self._program("shell.glsl", dict(base, FORWARD=True))[:2]
+        shell = self._program("shell.glsl", dict(base, FORWARD=True))
         background = self._program(
             "background.glsl",
             {
@@ -117,8 +111,8 @@ class ForwardPath:
                 "LUT_SIZE": base["LUT_SIZE"],
                 "RELIT_OUT": base["RELIT_OUT"],
             },
-        )[:2]
-        return ForwardPrograms(groups, reversed_groups, shell, background)
+        )
+        return ForwardPrograms(reversed_groups, shell, background)
 
     def depth_prepass(self, cameras: Sequence[Camera], fbo: Any, w: int, h: int) -> None:
         """Depth of the nearest surface or CG object per pixel of the depth-only `fbo`
@@ -131,7 +125,7 @@ class ForwardPath:
         ctx.enable(ctx.DEPTH_TEST)
         ctx.depth_func = "<"
         ctx.disable(ctx.CULL_FACE)
-        prog, vao, _ = self._program("depth.glsl", {})
+        prog, vao = self._program("depth.glsl", {})
         for i, cam in enumerate(cameras):
             fbo.viewport = (i * w, 0, w, h)
             geometry_uniforms(prog, cam)
@@ -232,9 +226,7 @@ class ForwardPath:
         )
 
     def release(self) -> None:
-        for prog, vao, rev in self._cache.values():
-            if rev is not None:
-                rev.release()
+        for prog, vao in self._cache.values():
             vao.release()
             prog.release()
         self._cache.clear()

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from andon.engine.gl.scene_gpu import SceneGpu
 from andon.engine.gl.shaders import build_program
+from andon.engine.lightmap import barycentric_2d
 
 ILLUM_MAP_STILL_FRAMES = 2
 # texels by which each triangle is grown around its chart (covers a bilinear footprint)
@@ -68,17 +69,8 @@ def padded_rows(
     move *= np.minimum(1.0, _MAX_MITER * pad / np.maximum(norm, 1e-12))
     q = p + np.where(ok[:, None, None], move, 0.0)
     # barycentric coordinates of the grown corners in their own triangle
-    a, b, c = p[:, 0:1], p[:, 1:2], p[:, 2:3]
-    det = np.where(ok, area2, 1.0)[:, None]
-    w1 = (
-        (q[..., 0] - a[..., 0]) * (c[..., 1] - a[..., 1])
-        - (c[..., 0] - a[..., 0]) * (q[..., 1] - a[..., 1])
-    ) / det
-    w2 = (
-        (b[..., 0] - a[..., 0]) * (q[..., 1] - a[..., 1])
-        - (q[..., 0] - a[..., 0]) * (b[..., 1] - a[..., 1])
-    ) / det
-    w = np.stack([1.0 - w1 - w2, w1, w2], axis=-1)  # (m, 3 corners, 3 weights)
+    w = barycentric_2d(p[:, 0:1], p[:, 1:2], p[:, 2:3], q)  # (m, 3 corners, 3 weights)
+    w = np.where(ok[:, None, None], w, np.eye(3))  # no area: the corners stay
     grown = tri.copy()
     grown[:, :, 0:3] = np.einsum("mkj,mjd->mkd", w, tri[:, :, 0:3])
     grown[:, :, 6:8] = q / scale
@@ -95,9 +87,8 @@ class IlluminanceMap:
         self.gpu = gpu
         self.size = size
         self.layer = layer
-        first, count = gpu.layer_range(layer)
-        rows = gpu.rows[first : first + count]
-        self._vbo = ctx.buffer(rows.tobytes())
+        self._first, self._count = gpu.layer_range(layer)
+        rows = gpu.rows[self._first : self._first + self._count]
         self._grown = ctx.buffer(padded_rows(rows, size).tobytes())
         self._maps: dict[str, tuple[Any, Any, Any]] = {}  # id -> (key, texture, fbo)
         self._spare: list[tuple[Any, Any]] = []
@@ -122,7 +113,7 @@ class IlluminanceMap:
         if key not in self._programs:
             prog = build_program(self.ctx, "texels.glsl", defines)
             fmt = ("3f 3f 2f 3f", "in_position", "in_normal", "in_uv", "in_ids")
-            vao = self.ctx.vertex_array(prog, [(self._vbo, *fmt)], skip_errors=True)
+            vao = self.ctx.vertex_array(prog, [(self.gpu.vbo, *fmt)], skip_errors=True)
             grown = self.ctx.vertex_array(prog, [(self._grown, *fmt)], skip_errors=True)
             self._programs[key] = (prog, vao, grown)
         return self._programs[key]
@@ -146,7 +137,7 @@ class IlluminanceMap:
         # the triangles in front, their grown copies behind: padding fills only what no
         # triangle covers
         prog["u_depth"].value = 0.0
-        vao.render()
+        vao.render(first=self._first, vertices=self._count)
         prog["u_depth"].value = 0.5
         grown.render()
         self.renders += 1
@@ -249,4 +240,3 @@ class IlluminanceMap:
         self.sum.release()
         self._depth.release()
         self._grown.release()
-        self._vbo.release()

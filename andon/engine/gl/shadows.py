@@ -188,7 +188,8 @@ class ShadowAtlas:
             faces = set(range(n))
             if moving < full and frusta is not None and n == 6:
                 faces = visible_faces(np.asarray(light.position, dtype=np.float64), frusta)
-            if all(held[k] == (key, k, moving) for k in faces) and any(held):
+            drawn = any(h is not None and h[0] == key for h in held)  # unmoved since drawn
+            if drawn and all(held[k] == (key, k, moving) for k in faces):
                 # still since last frame: now worth the full resolution — one light a
                 # frame, so that lights stopping together do not make one slow frame
                 if upgraded:
