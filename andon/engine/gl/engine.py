@@ -248,11 +248,11 @@ class GlEngine:
                     t["shell_fbo"] = ctx.framebuffer(
                         [t["final"], t["relit"], t["layer"]], t["depth"]
                     )
+                    # the glare rectangles are shaded again writing the unclipped codes
+                    t["pair_fbo"] = ctx.framebuffer([t["final"], t["relit"]], t["depth"])
                 else:
                     t["relit_fbo"] = ctx.framebuffer([t["relit"], t["layer"]])
-            # a forward glare frame writes the unclipped codes beside the 8-bit ones
-            colour = [t["final"], t["relit"]] if glare and forward else [t["final"]]
-            t["final_fbo"] = ctx.framebuffer(colour, t["depth"] if forward else None)
+            t["final_fbo"] = ctx.framebuffer([t["final"]], t["depth"] if forward else None)
             self._targets[key] = t
         return self._targets[key]
 
@@ -554,6 +554,8 @@ class GlEngine:
                 w,
                 h,
                 shell_fbo=t["shell_fbo"] if glare else None,
+                relit_fbo=t["pair_fbo"] if glare else None,
+                inner=inner if glare else (),
             )
             t4 = self._sync()
             if glare:

@@ -34,15 +34,21 @@ Draw = tuple[Any, Any, int, int]  # program, vertex array, first vertex (or inde
 class ForwardPrograms:
     """The programs of one frame's variant: each triangle group's draw, groups and their
     triangles in reverse vertex-buffer order (over the reversed index buffer, for the
-    equality pass's ties), the shells', the background's."""
+    equality pass's ties), the shells', the background's; in a glare frame the same groups
+    and background again writing the unclipped codes too (drawn only in the glare's
+    rectangles: elsewhere nothing reads them)."""
 
     reversed_groups: list[Draw]
     shell: tuple[Any, Any]
     background: tuple[Any, Any]
+    relit_groups: list[Draw]
+    relit_background: tuple[Any, Any] | None
 
     def all(self) -> list[Any]:
         """Every program of the frame's shading passes."""
-        return [d[0] for d in self.reversed_groups] + [self.shell[0], self.background[0]]
+        progs = [d[0] for d in self.reversed_groups + self.relit_groups]
+        progs += [self.shell[0], self.background[0]]
+        return progs + ([self.relit_background[0]] if self.relit_background else [])
 
 
 class ForwardPath:
@@ -88,9 +94,19 @@ class ForwardPath:
     def programs(self, defines: dict[str, Any]) -> ForwardPrograms:
         """The programs for a frame with the relight `defines` (engine.py)."""
         base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
-        # a glare frame writes the unclipped codes beside the 8-bit ones, for the composite
-        base["RELIT_OUT"] = bool(defines.get("GLARE"))
-        reversed_groups: list[Draw] = []
+        glare = bool(defines.get("GLARE"))
+        # a glare frame's shells write the unclipped codes and the glare layer too
+        shell = self._program("shell.glsl", dict(base, FORWARD=True, RELIT_OUT=glare))
+        return ForwardPrograms(
+            self._groups(dict(base, RELIT_OUT=False)),
+            shell,
+            self._background(base, False),
+            self._groups(dict(base, RELIT_OUT=True)) if glare else [],
+            self._background(base, True) if glare else None,
+        )
+
+    def _groups(self, base: dict[str, Any]) -> list[Draw]:
+        draws: list[Draw] = []
         n = self.gpu.n_vertices
         for key, (first, count) in self.gpu.draws.items():
             layer, table, closed = key
@@ -99,20 +115,21 @@ class ForwardPath:
             if closed >= 0:  # one material whose tables are compiled in
                 d.update(self.gpu.closed_table(closed))
             prog, vao = self._program("forward.glsl", d)
-            reversed_groups.append((prog, vao, n - first - count, count))
-        reversed_groups.reverse()
-        shell = self._program("shell.glsl", dict(base, FORWARD=True))
-        background = self._program(
+            draws.append((prog, vao, n - first - count, count))
+        draws.reverse()
+        return draws
+
+    def _background(self, base: dict[str, Any], relit_out: bool) -> tuple[Any, Any]:
+        return self._program(
             "background.glsl",
             {
                 "N_MAT": base["N_MAT"],
                 "HAS_TABLE": self.gpu.is_table_material(self.default_material),
                 "N_TABLE_ROWS": base["N_TABLE_ROWS"],
                 "LUT_SIZE": base["LUT_SIZE"],
-                "RELIT_OUT": base["RELIT_OUT"],
+                "RELIT_OUT": relit_out,
             },
         )
-        return ForwardPrograms(reversed_groups, shell, background)
 
     def depth_prepass(self, cameras: Sequence[Camera], fbo: Any, w: int, h: int) -> None:
         """Depth of the nearest surface or CG object per pixel of the depth-only `fbo`
@@ -140,41 +157,56 @@ class ForwardPath:
         w: int,
         h: int,
         shell_fbo: Any = None,
+        relit_fbo: Any = None,
+        inner: Sequence[Rect | None] = (),
     ) -> None:
-        """Shade every visible pixel into `fbo` (8-bit; programs with RELIT_OUT also write
-        the unclipped codes to a second attachment) after the depth pre-pass; the shells
-        add their own depth, and are drawn into `shell_fbo` when given (a glare frame's
-        8-bit, unclipped and glare-layer targets)."""
+        """Shade every visible pixel into the 8-bit `fbo` after the depth pre-pass; the
+        shells add their own depth, and are drawn into `shell_fbo` when given (a glare
+        frame's 8-bit, unclipped and glare-layer targets). In a glare frame each view's
+        `inner` rectangle is shaded again into `relit_fbo` (8-bit and unclipped codes):
+        the composite reads the unclipped codes there only, and writing them everywhere
+        would cost a float target's bandwidth over the whole frame."""
         ctx = self.ctx
         for prog in programs.all():
             prog["u_output_scale"].value = 1.0 / 255.0
-        fbo.depth_mask = False
-        fbo.use()
         ctx.enable(ctx.DEPTH_TEST)
         ctx.depth_func = "=="
-        for i, cam in enumerate(cameras):
-            fbo.viewport = (i * w, 0, w, h)
+
+        def surfaces(target: Any, groups: list[Draw], background: tuple[Any, Any], i: int) -> None:
+            cam = cameras[i]
+            target.viewport = (i * w, 0, w, h)
             inv_exposure = 1.0 / cam.view.exposure
-            for prog, vao, first, count in programs.reversed_groups:
+            for prog, vao, first, count in groups:
                 geometry_uniforms(prog, cam)
                 if "u_inv_exposure" in prog:  # CG objects do not read the capture
                     prog["u_inv_exposure"].value = inv_exposure
                 vao.render(first=first, vertices=count)
-            # shells are not in the pre-pass: they write their depth over what they hide
-            target = fbo if shell_fbo is None else shell_fbo
-            ctx.depth_func = "<"
-            target.depth_mask = True
-            target.use()
+            background[0]["u_inv_exposure"].value = inv_exposure
+            background[1].render(vertices=3)
+
+        fbo.depth_mask = False
+        fbo.use()
+        for i in range(len(cameras)):
+            surfaces(fbo, programs.reversed_groups, programs.background, i)
+        if relit_fbo is not None and programs.relit_background is not None:
+            relit_fbo.depth_mask = False
+            relit_fbo.use()
+            for i, rect in enumerate(inner):
+                if rect is not None:
+                    relit_fbo.scissor = rect
+                    surfaces(relit_fbo, programs.relit_groups, programs.relit_background, i)
+            relit_fbo.scissor = None
+        # shells are not in the pre-pass: they write their depth over what they hide
+        target = fbo if shell_fbo is None else shell_fbo
+        ctx.depth_func = "<"
+        target.depth_mask = True
+        target.use()
+        for i, cam in enumerate(cameras):
             target.viewport = (i * w, 0, w, h)
             draw_shells(*programs.shell, cam, slot_lights, self.material_index)
-            target.depth_mask = False
-            fbo.use()
-            fbo.viewport = (i * w, 0, w, h)
-            ctx.depth_func = "=="
-            programs.background[0]["u_inv_exposure"].value = inv_exposure
-            programs.background[1].render(vertices=3)
         fbo.depth_mask = True
-        ctx.depth_func = "<"
+        if relit_fbo is not None:
+            relit_fbo.depth_mask = True
 
     def glare_rects(
         self, footprints: Sequence[Rect | None], sigma_px: tuple[float, float], w: int, h: int
