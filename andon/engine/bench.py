@@ -68,6 +68,7 @@ FULL_ROWS = (
     Row("glare pyramid, sigma <= 1.5 px per level", {"glare_max_sigma": 1.5}),
     Row("half-float buffers", {"half_float": True}),
     Row("no light culling, moving", {"cull": False}, moving=True),
+    Row("light masks per triangle (0.5 m grid), moving", {"light_reach": 0.5}, moving=True),
     Row("CG objects lit per pixel (no CG map), still", {"cg_map": False}),
     Row("default, lights moving 6 frames then still 6", {}, cycle=6),
 )

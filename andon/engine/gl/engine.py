@@ -43,6 +43,7 @@ from andon.engine.gl.context import GlContext
 from andon.engine.gl.forward import ForwardPath
 from andon.engine.gl.glare_pass import GlarePass
 from andon.engine.gl.illum_map import ILLUM_MAP_STILL_FRAMES, IlluminanceMap
+from andon.engine.gl.reach import band_maxima
 from andon.engine.gl.scene_gpu import GpuSettings, SceneGpu
 from andon.engine.gl.shaders import build_program
 from andon.engine.gl.shadows import ShadowAtlas
@@ -187,6 +188,7 @@ class GlEngine:
         self._virtual_cg = self._virtual_cg_illuminance()
         # lights adding less than this anywhere are skipped (culling.py)
         self._cull_lux = negligible_below_lux(self.gpu.materials)
+        self._ies_bands: dict[str, NDArray[np.float64]] = {}
         # f⁻¹(f(E estimate)) of each material, the real-illuminance estimate of shells
         e = np.asarray(self.scene.cg_real_illuminance, dtype=np.float64)[None]
         self._shell_e = [f.inverse(f.forward(e))[0] for f in self.gpu.materials]
@@ -279,6 +281,16 @@ class GlEngine:
                 continue
             kept.append(light)
         return kept, len(lights) - len(kept)
+
+    def _ies_band(self, relpath: str) -> NDArray[np.float64]:
+        """`reach.band_maxima` of an IES file's table as the shader's texture holds it."""
+        if relpath not in self._ies_bands:
+            phot = self.bundle.photometry(relpath)
+            table = phot.to_table(self.settings.ies_theta, self.settings.ies_psi)
+            values = np.asarray(table.values, dtype=np.float64)
+            peak = float(phot.max_candela)
+            self._ies_bands[relpath] = band_maxima(values / peak if peak > 0 else values * 0.0)
+        return self._ies_bands[relpath]
 
     def _peak(self, light: AnyLight) -> float:
         if light.ies is not None and light.intensity is None:
@@ -533,7 +545,12 @@ class GlEngine:
         stats.variant = defines
         self._last_frame = (cameras, slot_lights, w, h)
         if self.settings.forward:
-            programs = self.forward.programs(defines)
+            masks = None
+            if live and self.settings.light_reach > 0:
+                masks = self.gpu.reach.masks(
+                    live, self.gpu.anchor, self._peak, self._ies_band, self._cull_lux
+                )
+            programs = self.forward.programs(defines, masks)
             self.forward.depth_prepass(cameras, t["depth_fbo"], w, h)
             t3 = self._sync()
             uniforms = self._frame_uniforms(

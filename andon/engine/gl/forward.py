@@ -15,6 +15,9 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
+import numpy as np
+from numpy.typing import NDArray
+
 from andon.engine.gl.cameras import (
     AnyLight,
     Camera,
@@ -24,6 +27,7 @@ from andon.engine.gl.cameras import (
     grow_rect,
 )
 from andon.engine.gl.glare_pass import GlarePass
+from andon.engine.gl.reach import group_order
 from andon.engine.gl.scene_gpu import SceneGpu
 from andon.engine.gl.shaders import build_program
 
@@ -69,6 +73,13 @@ class ForwardPath:
         self.default_material = default_material
         self.glare_pass = glare
         self._cache: dict[tuple[Any, ...], tuple[Any, Any]] = {}
+        # the frame's triangle order (grouped by light mask, reach.py) for the pre-pass, and
+        # reversed for the shading pass's ties; rewritten only when the masks change
+        n = gpu.n_vertices
+        self._order_ibo = ctx.buffer(reserve=4 * n)
+        self._reversed_ibo = ctx.buffer(reserve=4 * n)
+        self._arranged: bytes | None = b"unset"
+        self._runs: list[tuple[int, int, int, int]] = []
 
     def _program(self, name: str, defines: dict[str, Any]) -> tuple[Any, Any]:
         key = (name, *sorted(defines.items()))
@@ -85,16 +96,20 @@ class ForwardPath:
             else:
                 layout = []
             # a variant may not read every attribute (CG objects have no lightmap uv); the
-            # shading groups draw over the reversed index buffer
-            ibo = self.gpu.reversed_ibo if name == "forward.glsl" else None
+            # shading groups draw over the reversed order, the pre-pass over the order
+            ibo = {"forward.glsl": self._reversed_ibo, "depth.glsl": self._order_ibo}.get(name)
             vao = self.ctx.vertex_array(prog, layout, ibo, 4, skip_errors=True)
             self._cache[key] = (prog, vao)
         return self._cache[key]
 
-    def programs(self, defines: dict[str, Any]) -> ForwardPrograms:
-        """The programs for a frame with the relight `defines` (engine.py)."""
+    def programs(
+        self, defines: dict[str, Any], masks: NDArray[np.int64] | None = None
+    ) -> ForwardPrograms:
+        """The programs for a frame with the relight `defines` (engine.py); `masks`: the
+        light mask of each surface triangle (reach.py), None for every light everywhere."""
         base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
         glare = bool(defines.get("GLARE"))
+        self._arrange(masks)
         # a glare frame's shells write the unclipped codes and the glare layer too
         shell = self._program("shell.glsl", dict(base, FORWARD=True, RELIT_OUT=glare))
         return ForwardPrograms(
@@ -105,18 +120,37 @@ class ForwardPath:
             self._background(base, True) if glare else None,
         )
 
+    def _arrange(self, masks: NDArray[np.int64] | None) -> None:
+        """Order the triangles by (group, light mask) for this frame's draws."""
+        key = None if masks is None else masks.tobytes()
+        if key == self._arranged:
+            return
+        n_tri = self.gpu.n_vertices // 3
+        mask = np.full(n_tri, -1, dtype=np.int64)  # -1: every light
+        if masks is not None:
+            first, count = self.gpu.surface_triangles
+            mask[first : first + count] = masks
+        order, self._runs = group_order(self.gpu.triangle_group, mask)
+        corners = (3 * order[:, None] + np.arange(3)).astype(np.int32)
+        self._order_ibo.write(corners.tobytes())
+        self._reversed_ibo.write(np.ascontiguousarray(corners[::-1]).tobytes())
+        self._arranged = key
+
     def _groups(self, base: dict[str, Any]) -> list[Draw]:
+        """The shading draws, in the reverse of the pre-pass's order."""
+        keys = list(self.gpu.draws)
+        n_tri = self.gpu.n_vertices // 3
         draws: list[Draw] = []
-        n = self.gpu.n_vertices
-        for key, (first, count) in self.gpu.draws.items():
-            layer, table, closed = key
+        for group, mask, first, count in reversed(self._runs):
+            layer, table, closed = keys[group]
             d = dict(base, LAYER=layer, HAS_TABLE=table)
-            d["ONLY_TABLES"] = self.gpu.only_tables[key]
+            d["ONLY_TABLES"] = self.gpu.only_tables[keys[group]]
             if closed >= 0:  # one material whose tables are compiled in
                 d.update(self.gpu.closed_table(closed))
+            if mask >= 0:
+                d["SLOT_MASK"] = mask
             prog, vao = self._program("forward.glsl", d)
-            draws.append((prog, vao, n - first - count, count))
-        draws.reverse()
+            draws.append((prog, vao, 3 * (n_tri - first - count), 3 * count))
         return draws
 
     def _background(self, base: dict[str, Any], relit_out: bool) -> tuple[Any, Any]:
@@ -262,3 +296,5 @@ class ForwardPath:
             vao.release()
             prog.release()
         self._cache.clear()
+        self._order_ibo.release()
+        self._reversed_ibo.release()

@@ -17,6 +17,7 @@ from numpy.typing import NDArray
 from andon.engine.bundle import Geometry, SceneBundle
 from andon.engine.errors import InputError
 from andon.engine.gl.cameras import TriangleBounds
+from andon.engine.gl.reach import LightReach, split_on_grid
 from andon.engine.lightmap import triangle_atlas
 from andon.engine.response import LinearResponse, PowerResponse, TableResponse
 
@@ -45,6 +46,11 @@ class GpuSettings:
     cg_map: bool = True  # ... on CG objects too, from a chart per triangle (illum_map.py)
     cg_map_texel: float = 0.004  # m per texel of the CG objects' charts
     forward: bool = True  # shade while rasterising (depth pre-pass) instead of a G-buffer pass
+    # m: grid pitch on which large surface triangles are split, so that the forward passes
+    # evaluate each per-pixel light only on the triangles it can reach (reach.py). 0 (every
+    # light on every triangle) by default: on the demo the extra draws and the cut edges'
+    # partly covered blocks cost more than the lights left out save (docs/benchmarks.md)
+    light_reach: float = 0.0
     profile: bool = False  # wait for the GPU after each stage, so stage times are true
 
 
@@ -132,6 +138,10 @@ class SceneGpu:
         self.anchor = 0.5 * (self.bbox[0] + self.bbox[1])
         self.extent = float(np.linalg.norm(self.bbox[1] - self.bbox[0]))
         rows = np.concatenate([_unindexed(g, layer, self.anchor) for g, layer in layers])
+        # shadow maps need no split triangles: their positions are taken before the split
+        shadow_positions = np.ascontiguousarray(rows[:, :3])
+        if settings.forward and settings.light_reach > 0:
+            rows = split_on_grid(rows, settings.light_reach, LAYER_SURFACE)
         # CG objects have no lightmap: their uv is a chart per triangle, for the CG map
         self.cg_atlas_size: tuple[int, int] | None = None  # (width, height) texels
         if bundle.cg is not None and settings.cg_map:
@@ -172,9 +182,12 @@ class SceneGpu:
         self.draws: dict[tuple[int, bool, int], tuple[int, int]] = {}
         # groups of table materials whose every channel is a table need no closed forms
         self.only_tables: dict[tuple[int, bool, int], bool] = {}
+        # each triangle's group: its index in `draws` (groups are contiguous, in order)
+        self.triangle_group = np.zeros(len(group), dtype=np.int64)
         for g in np.unique(group, axis=0):
             idx = np.flatnonzero((group == g).all(axis=1))
             key = (int(g[0]), bool(g[1]), int(g[2]))
+            self.triangle_group[idx] = len(self.draws)
             self.draws[key] = (3 * int(idx[0]), 3 * len(idx))
             mats = np.unique(rows[3 * idx, 9].astype(int))
             self.only_tables[key] = key[1] and bool(all_table[mats].all())
@@ -184,10 +197,12 @@ class SceneGpu:
         self.triangle_bounds = TriangleBounds.of(world)
         self.vbo = self._keep(ctx.buffer(rows.tobytes()))
         self.n_vertices = len(rows)
-        # the triangles in the opposite order (vertex order within each kept)
-        tri = np.arange(len(rows), dtype=np.int32).reshape(-1, 3)[::-1]
-        self.reversed_ibo = self._keep(ctx.buffer(np.ascontiguousarray(tri).tobytes()))
-        self.shadow_vbo = self._keep(ctx.buffer(np.ascontiguousarray(rows[:, :3]).tobytes()))
+        self.shadow_vbo = self._keep(ctx.buffer(shadow_positions.tobytes()))
+        # which per-pixel lights can reach each surface triangle (reach.py)
+        first, count = self.layer_range(int(LAYER_SURFACE))
+        self.surface_triangles = (first // 3, count // 3)  # (first triangle, count)
+        surface = rows[first : first + count].reshape(-1, 3, rows.shape[1]).astype(np.float64)
+        self.reach = LightReach(surface[:, :, :3], surface[:, 0, 3:6])
         self._paraboloid_vbo: Any = None
         self.materials = [m.response for m in scene.materials]
         self.response_uniform, lut_rows = self._responses()

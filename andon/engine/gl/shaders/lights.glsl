@@ -166,31 +166,35 @@ vec3 lights_illuminance(vec3 p, vec3 n, int own, int count) {
 #if defined FIXED_COUNT
 // The same over FIXED_COUNT slots written out one by one, so that each slot's kind is a
 // constant and the code of the kinds it is not is never built (a compiler does not unroll
-// a loop this large).
+// a loop this large). SLOT_MASK (reach.py) leaves out the first eight slots whose bit is
+// clear: lights that add nothing to the triangles of this draw.
+#if !defined SLOT_MASK
+#define SLOT_MASK 255
+#endif
 vec3 lights_fixed(vec3 p, vec3 n, int own) {
     vec3 sum = vec3(0.0);
-#if FIXED_COUNT > 0
+#if FIXED_COUNT > 0 && (SLOT_MASK & 1) != 0
     sum += light_term(0, p, n, own);
 #endif
-#if FIXED_COUNT > 1
+#if FIXED_COUNT > 1 && (SLOT_MASK & 2) != 0
     sum += light_term(1, p, n, own);
 #endif
-#if FIXED_COUNT > 2
+#if FIXED_COUNT > 2 && (SLOT_MASK & 4) != 0
     sum += light_term(2, p, n, own);
 #endif
-#if FIXED_COUNT > 3
+#if FIXED_COUNT > 3 && (SLOT_MASK & 8) != 0
     sum += light_term(3, p, n, own);
 #endif
-#if FIXED_COUNT > 4
+#if FIXED_COUNT > 4 && (SLOT_MASK & 16) != 0
     sum += light_term(4, p, n, own);
 #endif
-#if FIXED_COUNT > 5
+#if FIXED_COUNT > 5 && (SLOT_MASK & 32) != 0
     sum += light_term(5, p, n, own);
 #endif
-#if FIXED_COUNT > 6
+#if FIXED_COUNT > 6 && (SLOT_MASK & 64) != 0
     sum += light_term(6, p, n, own);
 #endif
-#if FIXED_COUNT > 7
+#if FIXED_COUNT > 7 && (SLOT_MASK & 128) != 0
     sum += light_term(7, p, n, own);
 #endif
 #if FIXED_COUNT > 8
