@@ -245,13 +245,10 @@ class GlEngine:
                 # the composite writes the 8-bit frame while it reads `relit`: its own fbo
                 t["composite_fbo"] = ctx.framebuffer([t["final"]])
                 if forward:
-                    t["layer_fbo"] = ctx.framebuffer([t["layer"]], t["depth"])
-                    # the shells' draw writes 8-bit and unclipped codes and the glare layer
-                    t["shell_fbo"] = ctx.framebuffer(
+                    # the whole shading pass, its colour masks choosing the targets
+                    t["glare_fbo"] = ctx.framebuffer(
                         [t["final"], t["relit"], t["layer"]], t["depth"]
                     )
-                    # the glare rectangles are shaded again writing the unclipped codes
-                    t["pair_fbo"] = ctx.framebuffer([t["final"], t["relit"]], t["depth"])
                 else:
                     t["relit_fbo"] = ctx.framebuffer([t["relit"], t["layer"]])
             t["final_fbo"] = ctx.framebuffer([t["final"]], t["depth"] if forward else None)
@@ -562,16 +559,14 @@ class GlEngine:
             if glare:
                 # the shading pass writes the shells' codes into the cleared glare layer
                 inner, outer = self.forward.glare_rects(footprints, sigma, w, h)
-                self.forward.clear_layer(t["layer_fbo"], outer)
+                self.forward.clear_layer(t["glare_fbo"], outer)
             self.forward.shade(
                 programs,
                 cameras,
                 slot_lights,
-                t["final_fbo"],
+                t["glare_fbo"] if glare else t["final_fbo"],
                 w,
                 h,
-                shell_fbo=t["shell_fbo"] if glare else None,
-                relit_fbo=t["pair_fbo"] if glare else None,
                 inner=inner if glare else (),
             )
             t4 = self._sync()
@@ -719,10 +714,9 @@ class GlEngine:
         for tgt in self._targets.values():
             for name in (  # framebuffers before what they hold
                 "final_fbo",
-                "shell_fbo",
+                "glare_fbo",
                 "depth_fbo",
                 "composite_fbo",
-                "layer_fbo",
                 "relit_fbo",
                 "gfbo",
                 "final",

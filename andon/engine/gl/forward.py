@@ -33,6 +33,13 @@ from andon.engine.gl.shaders import build_program
 
 Draw = tuple[Any, Any, int, int]  # program, vertex array, first vertex (or index), count
 
+# colour masks of a glare frame's framebuffer (8-bit codes, unclipped codes, glare layer)
+_ON, _OFF = (True, True, True, True), (False, False, False, False)
+_ONLY_FINAL = (_ON, _OFF, _OFF)
+_FINAL_AND_RELIT = (_ON, _ON, _OFF)
+_ONLY_LAYER = (_OFF, _OFF, _ON)
+_ALL = (_ON, _ON, _ON)
+
 
 @dataclass(frozen=True)
 class ForwardPrograms:
@@ -190,57 +197,60 @@ class ForwardPath:
         fbo: Any,
         w: int,
         h: int,
-        shell_fbo: Any = None,
-        relit_fbo: Any = None,
         inner: Sequence[Rect | None] = (),
     ) -> None:
-        """Shade every visible pixel into the 8-bit `fbo` after the depth pre-pass; the
-        shells add their own depth, and are drawn into `shell_fbo` when given (a glare
-        frame's 8-bit, unclipped and glare-layer targets). In a glare frame each view's
-        `inner` rectangle is shaded again into `relit_fbo` (8-bit and unclipped codes):
-        the composite reads the unclipped codes there only, and writing them everywhere
-        would cost a float target's bandwidth over the whole frame."""
+        """Shade every visible pixel after the depth pre-pass; the shells add their own
+        depth. `fbo`: the 8-bit frame, or in a glare frame its `glare_fbo` (8-bit and
+        unclipped codes, glare layer): there the surfaces write the 8-bit codes only, each
+        view's `inner` rectangle is shaded again writing the unclipped codes too (the
+        composite reads them there only: writing them everywhere would cost a float
+        target's bandwidth over the whole frame) and the shells write all three. Colour
+        masks, not framebuffers, select the targets: a software rasteriser finishes its
+        scene whenever the framebuffer changes."""
         ctx = self.ctx
         for prog in programs.all():
             prog["u_output_scale"].value = 1.0 / 255.0
         ctx.enable(ctx.DEPTH_TEST)
         ctx.depth_func = "=="
+        glare = programs.relit_background is not None
 
-        def surfaces(target: Any, groups: list[Draw], background: tuple[Any, Any], i: int) -> None:
-            cam = cameras[i]
-            target.viewport = (i * w, 0, w, h)
-            inv_exposure = 1.0 / cam.view.exposure
-            for prog, vao, first, count in groups:
-                geometry_uniforms(prog, cam)
+        # each program draws every view before the next is bound: half the program changes
+        def draw(prog: Any, vao: Any, views: list[tuple[int, int, int]]) -> None:
+            for i, first, count in views:
+                cam = cameras[i]
+                fbo.viewport = (i * w, 0, w, h)
+                if scissor is not None:
+                    fbo.scissor = scissor[i]
+                if "u_clip_from_anchor" in prog:  # not the background's
+                    geometry_uniforms(prog, cam)
                 if "u_inv_exposure" in prog:  # CG objects do not read the capture
-                    prog["u_inv_exposure"].value = inv_exposure
+                    prog["u_inv_exposure"].value = 1.0 / cam.view.exposure
                 vao.render(first=first, vertices=count)
-            background[0]["u_inv_exposure"].value = inv_exposure
-            background[1].render(vertices=3)
 
         fbo.depth_mask = False
         fbo.use()
-        for i in range(len(cameras)):
-            surfaces(fbo, programs.reversed_groups, programs.background, i)
-        if relit_fbo is not None and programs.relit_background is not None:
-            relit_fbo.depth_mask = False
-            relit_fbo.use()
-            for i, rect in enumerate(inner):
-                if rect is not None:
-                    relit_fbo.scissor = rect
-                    surfaces(relit_fbo, programs.relit_groups, programs.relit_background, i)
-            relit_fbo.scissor = None
+        if glare:
+            fbo.color_mask = _ONLY_FINAL
+        every = range(len(cameras))
+        scissor: Sequence[Rect | None] | None = None
+        for prog, vao, first, count in programs.reversed_groups:
+            draw(prog, vao, [(i, first, count) for i in every])
+        draw(*programs.background, [(i, 0, 3) for i in every])
+        if glare and programs.relit_background is not None:
+            fbo.color_mask = _FINAL_AND_RELIT
+            scissor = inner
+            seen = [i for i in every if inner[i] is not None]
+            for prog, vao, first, count in programs.relit_groups:
+                draw(prog, vao, [(i, first, count) for i in seen])
+            draw(*programs.relit_background, [(i, 0, 3) for i in seen])
+            fbo.scissor = None
+            fbo.color_mask = _ALL
         # shells are not in the pre-pass: they write their depth over what they hide
-        target = fbo if shell_fbo is None else shell_fbo
         ctx.depth_func = "<"
-        target.depth_mask = True
-        target.use()
-        for i, cam in enumerate(cameras):
-            target.viewport = (i * w, 0, w, h)
-            draw_shells(*programs.shell, cam, slot_lights, self.material_index)
         fbo.depth_mask = True
-        if relit_fbo is not None:
-            relit_fbo.depth_mask = True
+        for i, cam in enumerate(cameras):
+            fbo.viewport = (i * w, 0, w, h)
+            draw_shells(*programs.shell, cam, slot_lights, self.material_index)
 
     def glare_rects(
         self, footprints: Sequence[Rect | None], sigma_px: tuple[float, float], w: int, h: int
@@ -258,14 +268,16 @@ class ForwardPath:
             outer.append(None if fp is None else grow_rect(fp, 2 * support, i * w, w, h, align))
         return inner, outer
 
-    def clear_layer(self, layer_fbo: Any, outer: Sequence[Rect | None]) -> None:
-        """Zero the glare layer in the outer rectangles (before the shading pass, whose
-        shells write their codes into it)."""
-        layer_fbo.depth_mask = False  # clear() would clear the shared depth buffer too
-        layer_fbo.use()
+    def clear_layer(self, glare_fbo: Any, outer: Sequence[Rect | None]) -> None:
+        """Zero the glare layer (the third target of `glare_fbo`) in the outer rectangles,
+        before the shading pass, whose shells write their codes into it."""
+        glare_fbo.depth_mask = False  # clear() would clear the shared depth buffer too
+        glare_fbo.color_mask = _ONLY_LAYER
+        glare_fbo.use()
         for r in outer:
             if r is not None:
-                layer_fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=r)
+                glare_fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=r)
+        glare_fbo.color_mask = _ALL
 
     def glare(
         self,
