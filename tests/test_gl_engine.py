@@ -326,6 +326,45 @@ def test_ies_light_and_baked_lightmap_agree(
     assert_agrees(run_both(gl, scene, state))
 
 
+def test_axial_ies_with_few_angles_is_compiled_in_and_agrees(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """An axially symmetric file with few polar angles is evaluated as its own
+    piecewise-linear curve in θ (no texture: SLOT_IES 3), zero past its last angle, and
+    agrees with the reference; a file with more angles keeps the texture."""
+    v, f = plane(4.0)
+    scene = make_bundle({"floor.ply": (v, f)})
+    # polar angles 90–180°: dark up to 90°, lit (and not zero) from it on
+    angles = np.arange(90.0, 181.0, 15.0)
+    cd = [200.0, 260.0, 330.0, 400.0, 450.0, 490.0, 500.0]
+    lines = [
+        "IESNA:LM-63-2002",
+        "[TEST] few angles",
+        "TILT=NONE",
+        f"1 -1 1 {len(angles)} 1 1 2 0.1 0.1 0.0",
+        "1.0 1.0 15",
+        " ".join(f"{a:g}" for a in angles),
+        "0",
+        " ".join(f"{c:g}" for c in cd),
+    ]
+    (scene.parent / "few.ies").write_text("\r\n".join(lines) + "\r\n", newline="")
+    state = LightingState(
+        lights=(
+            PointLight(
+                id="few", position=(0.2, 0.1, 0.8), direction=(1.0, 0.0, 0.4), ies="few.ies"
+            ),
+        )
+    )
+    results = run_both(gl, scene, state)
+    assert_agrees(results)
+    image = results[0][0].astype(int)
+    assert image.max() - image.min() > 40  # the cut at 90° and the rise are in view
+    bundle = load_bundle(scene)
+    with GlEngine(bundle, context=gl) as engine:
+        engine.relight([View(np.full((72, 96, 3), 90, np.uint8), INTR, DOWN)], state)
+        assert engine.stats.variant["SLOT_IES"] == "3"
+
+
 def test_still_baked_lightmaps_fold_into_the_illuminance_map(
     gl: GlContext, make_bundle: BundleMaker
 ) -> None:

@@ -55,6 +55,8 @@ Symmetry = Literal["axial", "quadrant", "bilateral", "bilateral-90-270", "none"]
 FEET_TO_METRES = 0.3048
 _TOL_DEG = 1e-4  # angles in a file closer than this (degrees) are the same angle
 _TOL_RAD = math.radians(_TOL_DEG)
+# radians: a direction this far outside a file's polar range still reads its end value
+IES_ANGLE_TOLERANCE = _TOL_RAD
 _TWO_PI = 2.0 * math.pi
 
 

@@ -44,11 +44,17 @@ from andon.engine.gl.forward import ForwardPath
 from andon.engine.gl.glare_pass import GlarePass
 from andon.engine.gl.illum_map import ILLUM_MAP_STILL_FRAMES, IlluminanceMap
 from andon.engine.gl.reach import band_maxima
-from andon.engine.gl.scene_gpu import GpuSettings, SceneGpu
+from andon.engine.gl.scene_gpu import (
+    CLOSED_TABLE_KNOTS,
+    GpuSettings,
+    SceneGpu,
+    piecewise_linear_glsl,
+)
 from andon.engine.gl.shaders import build_program
 from andon.engine.gl.shadows import ShadowAtlas
 from andon.engine.glare import sigma_pixels
 from andon.engine.lighting import Emitter, LightingState, SpotLight
+from andon.engine.photometry import IES_ANGLE_TOLERANCE
 from andon.engine.reference import View
 
 KIND_CODE = {"point": 0.0, "spot": 1.0, "emitter": 2.0}
@@ -72,25 +78,52 @@ TEXTURE_UNITS = {
 def _slot_defines(
     lights: Sequence[AnyLight], shadow_slots: dict[str, Any], bundle: SceneBundle
 ) -> dict[str, str]:
-    """Each slot's light kind, shadow kind and IES use as shader defines (lights.glsl)."""
+    """Each slot's light kind, shadow kind and IES use as shader defines (lights.glsl), and
+    the compiled-in curves of axially symmetric IES files with few polar angles."""
     if not lights:
         return {}
     kinds, shadows, ies = [], [], []
-    for light in lights:
+    curves: dict[int, str] = {}
+    for i, light in enumerate(lights):
         slot = shadow_slots.get(light.id)
         kinds.append(str(int(KIND_CODE[light.kind])))
         shadows.append("0" if slot is None else str(int(slot.kind)))
         if light.ies is None:
             ies.append("0")
-        else:
-            phot = bundle.photometry(light.ies)
-            axial = phot.photometric_type == 1 and phot.symmetry == "axial"
-            ies.append("2" if axial else "1")
-    return {
+            continue
+        phot = bundle.photometry(light.ies)
+        axial = phot.photometric_type == "C" and phot.symmetry == "axial"
+        curve = _ies_curve(phot) if axial else None
+        if curve is not None:
+            curves[i] = curve
+        ies.append("3" if curve is not None else ("2" if axial else "1"))
+    out = {
         "SLOT_KINDS": ", ".join(kinds),
         "SLOT_SHADOWS": ", ".join(shadows),
         "SLOT_IES": ", ".join(ies),
     }
+    if curves:
+        for i, curve in curves.items():
+            out[f"IES_F{i}(t)"] = curve
+        chain = "0.0"
+        for i in sorted(curves, reverse=True):
+            chain = f"((i) == {i} ? IES_F{i}(t) : {chain})"
+        out["IES_CURVE(i, t)"] = chain
+    return out
+
+
+def _ies_curve(phot: Any) -> str | None:
+    """GLSL of an axially symmetric type C file's intensity over its peak at polar angle t
+    (radians): linear between its polar angles and zero outside them, as
+    `Photometry.intensity` (None when it has more than CLOSED_TABLE_KNOTS angles)."""
+    theta = np.radians(np.asarray(phot.vertical_angles_deg, dtype=np.float64))
+    if not 2 <= len(theta) <= CLOSED_TABLE_KNOTS or np.any(np.diff(theta) <= 0.0):
+        return None
+    peak = float(phot.max_candela)
+    values = np.asarray(phot.candela, dtype=np.float64)[0] / (peak if peak > 0 else 1.0)
+    body = piecewise_linear_glsl("t", theta, values)
+    lo, hi = float(theta[0] - IES_ANGLE_TOLERANCE), float(theta[-1] + IES_ANGLE_TOLERANCE)
+    return f"(((t) >= {lo!r} && (t) <= {hi!r}) ? {body} : 0.0)"
 
 
 def _upload(texture: Any, views: Sequence[View]) -> None:
@@ -408,7 +441,7 @@ class GlEngine:
             uniforms = self._light_uniforms([light], self.gpu.anchor, slots)
             prog["u_lights"].write(uniforms.tobytes())
             unit = 0
-            if light.ies is not None:
+            if light.ies is not None and "u_ies" in prog:  # not with its curve compiled in
                 self.gpu.ies.use(unit)
                 prog["u_ies"].value = unit
                 prog["u_ies_size"].value = (

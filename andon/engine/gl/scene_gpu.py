@@ -88,14 +88,20 @@ def _closed_table_defines(channels: tuple[Any, ...]) -> dict[str, str] | None:
         x, y = ch.knots()
         if len(x) > CLOSED_TABLE_KNOTS:
             return None
-        terms = [repr(float(y[0]))]
-        for i in range(len(x) - 1):
-            w = float(x[i + 1] - x[i])
-            s = float(y[i + 1] - y[i]) / w
-            if s != 0.0:
-                terms.append(f"{s!r} * clamp((e) - {float(x[i])!r}, 0.0, {w!r})")
-        out[f"TABLE_F{k}(e)"] = "(" + " + ".join(terms) + ")"
+        out[f"TABLE_F{k}(e)"] = piecewise_linear_glsl("e", x, y)
     return out
+
+
+def piecewise_linear_glsl(arg: str, x: NDArray[np.float64], y: NDArray[np.float64]) -> str:
+    """GLSL of the curve through (x_i, y_i) (x increasing) at `arg`, held at y_0 below x_0
+    and at the last value above the last knot: y0 + Σ s_i · clamp(arg − x_i, 0, w_i)."""
+    terms = [repr(float(y[0]))]
+    for i in range(len(x) - 1):
+        w = float(x[i + 1] - x[i])
+        s = float(y[i + 1] - y[i]) / w
+        if s != 0.0:
+            terms.append(f"{s!r} * clamp(({arg}) - {float(x[i])!r}, 0.0, {w!r})")
+    return "(" + " + ".join(terms) + ")"
 
 
 def tessellate(vertices: NDArray[np.float64], max_edge: float) -> NDArray[np.float64]:

@@ -12,10 +12,11 @@
 uniform vec4 u_lights[N_LIGHTS * 7];
 
 // Each slot's light kind, shadow kind (0 none) and IES use (0 none, 1, 2 axially symmetric:
-// no azimuth to compute), fixed when the program
-// is built (SLOT_KINDS, SLOT_SHADOWS, SLOT_IES: comma lists): with the loops unrolled the
-// branches on them fold away, which matters on a software rasteriser that runs both sides
-// of every branch. Without them the values are read from u_lights per pixel.
+// no azimuth to compute, 3 axially symmetric with few polar angles: the file's own
+// piecewise-linear curve in θ compiled in as IES_F<slot>(θ), no texture), fixed when the
+// program is built (SLOT_KINDS, SLOT_SHADOWS, SLOT_IES: comma lists): with the loops
+// unrolled the branches on them fold away, which matters on a software rasteriser that
+// runs both sides of every branch. Without them the values are read from u_lights per pixel.
 #if defined SLOT_KINDS
 const int SLOT_KIND[N_LIGHTS] = int[N_LIGHTS](SLOT_KINDS);
 const int SLOT_SHADOW[N_LIGHTS] = int[N_LIGHTS](SLOT_SHADOWS);
@@ -111,11 +112,18 @@ float light_intensity(int i, vec3 dir) {
         vec3 local = vec3(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz),
                           dot(dir, a.xyz));
         float theta = acos(clamp(local.z, -1.0, 1.0));
-        // 2: axially symmetric (type C, one horizontal plane): ψ does not matter
-        float psi = IES_OF(i) == 2 ? 0.0 : atan(local.y, local.x);
-        vec2 uv = vec2((theta / 3.14159265358979 * (u_ies_size.x - 1.0) + 0.5) / u_ies_size.x,
-                       psi / 6.28318530717959 + 0.5 / u_ies_size.y);
-        intensity *= texture(u_ies, vec3(uv, layer)).r;
+#if defined IES_CURVE
+        if (IES_OF(i) == 3) {
+            intensity *= IES_CURVE(i, theta);
+        } else
+#endif
+        {
+            // 2: axially symmetric (type C, one horizontal plane): ψ does not matter
+            float psi = IES_OF(i) == 2 ? 0.0 : atan(local.y, local.x);
+            vec2 uv = vec2((theta / 3.14159265358979 * (u_ies_size.x - 1.0) + 0.5) / u_ies_size.x,
+                           psi / 6.28318530717959 + 0.5 / u_ies_size.y);
+            intensity *= texture(u_ies, vec3(uv, layer)).r;
+        }
     }
 #endif
     if (KIND_OF(i) == 1) {  // spot cone: smoothstep in cos α between the outer and inner cones
