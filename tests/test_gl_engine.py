@@ -403,7 +403,7 @@ def test_shadows_agree_away_from_shadow_edges(gl: GlContext, make_bundle: Bundle
     scene = make_bundle(
         {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}
     )
-    for kind in ("cube", "paraboloid"):
+    for kind, filtering in (("cube", "linear"), ("paraboloid", "linear"), ("cube", "nearest")):
         state = LightingState(
             lights=(
                 PointLight(id="p", position=(0.1, 0.0, 1.5), intensity=80.0),
@@ -417,7 +417,8 @@ def test_shadows_agree_away_from_shadow_edges(gl: GlContext, make_bundle: Bundle
                 ),
             )
         )
-        assert_agrees(run_both(gl, scene, state, settings=GpuSettings(shadow_kind=kind)), 0.99)
+        settings = GpuSettings(shadow_kind=kind, shadow_filter=filtering)
+        assert_agrees(run_both(gl, scene, state, settings=settings), 0.99)
 
 
 @pytest.mark.parametrize("scale", [0.01, 100.0])
@@ -961,3 +962,10 @@ def test_exposure_scales_the_real_illuminance_only(gl: GlContext, make_bundle: B
     a = compare(both[1], out, bright, state, ref)
     assert a.unexplained == 0 and a.interior_max <= 1, a
     assert np.abs(both[0].astype(int) - both[1].astype(int)).max() > 20  # per-view exposure
+
+
+def test_settings_name_an_unknown_choice() -> None:
+    with pytest.raises(ValueError, match=r"shadow_filter.*'bilinear'"):
+        GpuSettings(shadow_filter="bilinear")
+    with pytest.raises(ValueError, match=r"shadow_kind.*'sphere'"):
+        GpuSettings(shadow_kind="sphere")

@@ -61,6 +61,9 @@ FULL_ROWS = (
     ),
     Row("moving lights' shadows at 256, moving", {"shadow_moving_resolution": 256}, moving=True),
     Row("shadows dual-paraboloid, moving", {"shadow_kind": "paraboloid"}, moving=True),
+    Row(
+        "shadows without 2x2 filtering (nearest), moving", {"shadow_filter": "nearest"}, moving=True
+    ),
     Row("tables through LUT 1024 (not compiled in)", {"closed_tables": False}),
     Row("tables through LUT 256", {"lut_size": 256, "closed_tables": False}),
     Row("tables through LUT 4096", {"lut_size": 4096, "closed_tables": False}),

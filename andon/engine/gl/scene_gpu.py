@@ -36,6 +36,7 @@ class GpuSettings:
     shadow_moving_resolution: int = 512  # tiles of a light that moved this frame (0: same)
     shadow_kind: str = "cube"  # "cube" or "paraboloid" for point lights and emitters
     shadow_view_faces: bool = True  # moving lights' cube maps: only the faces in view
+    shadow_filter: str = "linear"  # "linear": hardware 2×2 PCF; "nearest": one texel's test
     glare_max_sigma: float = 3.0  # px at the blurred level; larger σ blurs a downsampled layer
     half_float: bool = False
     closed_tables: bool = True  # tables of few knots compiled in as constants (exact)
@@ -52,6 +53,16 @@ class GpuSettings:
     # partly covered blocks cost more than the lights left out save (docs/benchmarks.md)
     light_reach: float = 0.0
     profile: bool = False  # wait for the GPU after each stage, so stage times are true
+
+    def __post_init__(self) -> None:
+        for name, allowed in (
+            ("shadow_kind", ("cube", "paraboloid")),
+            ("shadow_filter", ("linear", "nearest")),
+        ):
+            if getattr(self, name) not in allowed:
+                raise ValueError(
+                    f"GpuSettings.{name}: expected one of {allowed}, got {getattr(self, name)!r}"
+                )
 
 
 def _unindexed(geom: Geometry, layer: float, anchor: NDArray[np.float64]) -> NDArray[np.float32]:

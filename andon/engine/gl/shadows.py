@@ -146,7 +146,9 @@ class ShadowAtlas:
             self.texture.release()
         self.texture = self.ctx.depth_texture((cols * self.res, rows * self.res))
         self.texture.compare_func = "<="
-        self.texture.filter = (self.ctx.LINEAR, self.ctx.LINEAR)
+        nearest = self.settings.shadow_filter == "nearest"
+        f = self.ctx.NEAREST if nearest else self.ctx.LINEAR
+        self.texture.filter = (f, f)
         self.texture.repeat_x = self.texture.repeat_y = False
         self.fbo = self.ctx.framebuffer(depth_attachment=self.texture)
         self.cols, self.rows = cols, rows
