@@ -269,7 +269,8 @@ class GlEngine:
             t["depth_fbo"] = ctx.framebuffer(depth_attachment=t["depth"])
             if glare:
                 dtype = "f2" if self.settings.half_float else "f4"
-                t["relit"] = ctx.texture(size, 4, dtype=dtype)
+                # 16-bit normalised: every pixel of a glare frame writes it (relit.glsl)
+                t["relit"] = ctx.texture(size, 4, dtype="nu2")
                 t["layer"] = ctx.texture(size, 4, dtype=dtype)
                 t["relit"].filter = (ctx.NEAREST, ctx.NEAREST)
                 # the glare's downsampling averages 2×2 texels in one filtered fetch
@@ -600,7 +601,7 @@ class GlEngine:
                 t["glare_fbo"] if glare else t["final_fbo"],
                 w,
                 h,
-                inner=inner if glare else (),
+                glare=glare,
             )
             t4 = self._sync()
             if glare:

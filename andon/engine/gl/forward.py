@@ -35,7 +35,6 @@ Draw = tuple[Any, Any, int, int]  # program, vertex array, first vertex (or inde
 
 # colour masks of a glare frame's framebuffer (8-bit codes, unclipped codes, glare layer)
 _ON, _OFF = (True, True, True, True), (False, False, False, False)
-_ONLY_FINAL = (_ON, _OFF, _OFF)
 _FINAL_AND_RELIT = (_ON, _ON, _OFF)
 _ONLY_LAYER = (_OFF, _OFF, _ON)
 _ALL = (_ON, _ON, _ON)
@@ -45,21 +44,15 @@ _ALL = (_ON, _ON, _ON)
 class ForwardPrograms:
     """The programs of one frame's variant: each triangle group's draw, groups and their
     triangles in reverse vertex-buffer order (over the reversed index buffer, for the
-    equality pass's ties), the shells', the background's; in a glare frame the same groups
-    and background again writing the unclipped codes too (drawn only in the glare's
-    rectangles: elsewhere nothing reads them)."""
+    equality pass's ties), the shells', the background's."""
 
     reversed_groups: list[Draw]
     shell: tuple[Any, Any]
     background: tuple[Any, Any]
-    relit_groups: list[Draw]
-    relit_background: tuple[Any, Any] | None
 
     def all(self) -> list[Any]:
         """Every program of the frame's shading passes."""
-        progs = [d[0] for d in self.reversed_groups + self.relit_groups]
-        progs += [self.shell[0], self.background[0]]
-        return progs + ([self.relit_background[0]] if self.relit_background else [])
+        return [d[0] for d in self.reversed_groups] + [self.shell[0], self.background[0]]
 
 
 class ForwardPath:
@@ -115,16 +108,14 @@ class ForwardPath:
         """The programs for a frame with the relight `defines` (engine.py); `masks`: the
         light mask of each surface triangle (reach.py), None for every light everywhere."""
         base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
+        # a glare frame writes the unclipped codes beside the 8-bit ones (relit.glsl), its
+        # shells the glare layer too
         glare = bool(defines.get("GLARE"))
         self._arrange(masks)
-        # a glare frame's shells write the unclipped codes and the glare layer too
-        shell = self._program("shell.glsl", dict(base, FORWARD=True, RELIT_OUT=glare))
         return ForwardPrograms(
-            self._groups(dict(base, RELIT_OUT=False)),
-            shell,
-            self._background(base, False),
-            self._groups(dict(base, RELIT_OUT=True)) if glare else [],
-            self._background(base, True) if glare else None,
+            self._groups(dict(base, RELIT_OUT=glare)),
+            self._program("shell.glsl", dict(base, FORWARD=True, RELIT_OUT=glare)),
+            self._background(base, glare),
         )
 
     def _arrange(self, masks: NDArray[np.int64] | None) -> None:
@@ -197,53 +188,32 @@ class ForwardPath:
         fbo: Any,
         w: int,
         h: int,
-        inner: Sequence[Rect | None] = (),
+        glare: bool = False,
     ) -> None:
         """Shade every visible pixel after the depth pre-pass; the shells add their own
-        depth. `fbo`: the 8-bit frame, or in a glare frame its `glare_fbo` (8-bit and
-        unclipped codes, glare layer): there the surfaces write the 8-bit codes only, each
-        view's `inner` rectangle is shaded again writing the unclipped codes too (the
-        composite reads them there only: writing them everywhere would cost a float
-        target's bandwidth over the whole frame) and the shells write all three. Colour
-        masks, not framebuffers, select the targets: a software rasteriser finishes its
-        scene whenever the framebuffer changes."""
+        depth. `fbo`: the 8-bit frame, or in a `glare` frame its glare framebuffer (8-bit
+        codes, unclipped codes as relit.glsl keeps them, glare layer), whose colour masks
+        choose the targets: the surfaces write the first two, the shells all three (a
+        software rasteriser finishes its scene whenever the framebuffer changes)."""
         ctx = self.ctx
         for prog in programs.all():
             prog["u_output_scale"].value = 1.0 / 255.0
         ctx.enable(ctx.DEPTH_TEST)
         ctx.depth_func = "=="
-        glare = programs.relit_background is not None
-
+        fbo.depth_mask = False
+        fbo.use()
+        if glare:
+            fbo.color_mask = _FINAL_AND_RELIT
         # each program draws every view before the next is bound: half the program changes
-        def draw(prog: Any, vao: Any, views: list[tuple[int, int, int]]) -> None:
-            for i, first, count in views:
-                cam = cameras[i]
+        for prog, vao, first, count in [*programs.reversed_groups, (*programs.background, 0, 3)]:
+            for i, cam in enumerate(cameras):
                 fbo.viewport = (i * w, 0, w, h)
-                if scissor is not None:
-                    fbo.scissor = scissor[i]
                 if "u_clip_from_anchor" in prog:  # not the background's
                     geometry_uniforms(prog, cam)
                 if "u_inv_exposure" in prog:  # CG objects do not read the capture
                     prog["u_inv_exposure"].value = 1.0 / cam.view.exposure
                 vao.render(first=first, vertices=count)
-
-        fbo.depth_mask = False
-        fbo.use()
         if glare:
-            fbo.color_mask = _ONLY_FINAL
-        every = range(len(cameras))
-        scissor: Sequence[Rect | None] | None = None
-        for prog, vao, first, count in programs.reversed_groups:
-            draw(prog, vao, [(i, first, count) for i in every])
-        draw(*programs.background, [(i, 0, 3) for i in every])
-        if glare and programs.relit_background is not None:
-            fbo.color_mask = _FINAL_AND_RELIT
-            scissor = inner
-            seen = [i for i in every if inner[i] is not None]
-            for prog, vao, first, count in programs.relit_groups:
-                draw(prog, vao, [(i, first, count) for i in seen])
-            draw(*programs.relit_background, [(i, 0, 3) for i in seen])
-            fbo.scissor = None
             fbo.color_mask = _ALL
         # shells are not in the pre-pass: they write their depth over what they hide
         ctx.depth_func = "<"

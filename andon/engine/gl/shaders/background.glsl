@@ -17,7 +17,8 @@ uniform int u_default_material;
 uniform float u_output_scale;   // 1/255 into an 8-bit target, 1 into a float one
 layout(location = 0) out vec4 o_color;
 #if defined RELIT_OUT
-layout(location = 1) out vec4 o_relit;  // unclipped codes, for the glare's composite
+#include "relit.glsl"
+layout(location = 1) out vec4 o_relit;  // unclipped codes (relit.glsl), for the composite
 #endif
 
 void main() {
@@ -26,7 +27,7 @@ void main() {
     vec3 relit = forward3(m, u_tone * (inverse3(m, captured) * u_inv_exposure));
     o_color = vec4(relit * u_output_scale, 1.0);
 #if defined RELIT_OUT
-    o_relit = vec4(relit, 1.0);
+    o_relit = vec4(relit / RELIT_RANGE, 1.0);
 #endif
 }
 #endif

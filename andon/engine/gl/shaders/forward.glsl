@@ -46,7 +46,8 @@ uniform float u_output_scale;
 
 layout(location = 0) out vec4 o_color;
 #if defined RELIT_OUT
-layout(location = 1) out vec4 o_relit;  // unclipped codes, for the glare's composite
+#include "relit.glsl"
+layout(location = 1) out vec4 o_relit;  // unclipped codes (relit.glsl), for the composite
 #endif
 
 void main() {
@@ -60,7 +61,7 @@ void main() {
     vec3 relit = shade(m, LAYER, captured, u_inv_exposure, v_position, v_normal, v_uv, v_object);
     o_color = vec4(relit * u_output_scale, 1.0);
 #if defined RELIT_OUT
-    o_relit = vec4(relit, 1.0);
+    o_relit = vec4(relit / RELIT_RANGE, 1.0);
 #endif
 }
 #endif

@@ -11,7 +11,8 @@ uniform vec2 u_direction;        // (1, 0) or (0, 1)
 uniform float u_weights[TAPS];   // weights for offsets 0..TAPS-1, symmetric
 uniform int u_eye_width;         // one eye's width at this pass's resolution
 #if defined COMPOSITE
-uniform sampler2D u_relit;       // full-resolution relit codes
+#include "relit.glsl"
+uniform sampler2D u_relit;       // full-resolution relit codes (relit.glsl)
 uniform sampler2D u_blurred;     // the blurred layer (possibly at lower resolution)
 uniform float u_strength;
 uniform vec2 u_blur_scale;       // blurred texture size / full size
@@ -22,7 +23,7 @@ out vec4 o_color;
 void main() {
 #if defined COMPOSITE
     ivec2 px = ivec2(gl_FragCoord.xy);
-    vec3 relit = texelFetch(u_relit, px, 0).rgb;
+    vec3 relit = texelFetch(u_relit, px, 0).rgb * RELIT_RANGE;
     vec2 size = vec2(textureSize(u_blurred, 0));
     vec3 glare;
     if (u_blur_scale.x >= 1.0) {

@@ -15,7 +15,8 @@ uniform int u_default_material;
 uniform int u_eye_width;
 uniform float u_inv_exposure[N_VIEWS];  // 1 / each view's exposure (f⁻¹(c) / exposure)
 
-layout(location = 0) out vec4 o_relit;
+#include "relit.glsl"
+layout(location = 0) out vec4 o_relit;  // 8-bit codes, or in a glare frame relit.glsl's
 #if defined GLARE
 layout(location = 1) out vec4 o_glare;
 #endif
@@ -37,7 +38,7 @@ void main() {
                       g1.xyz, g2.xy, int(g2.z + 0.5));
     }
 #if defined GLARE
-    o_relit = vec4(relit, 1.0);
+    o_relit = vec4(relit / RELIT_RANGE, 1.0);
     o_glare = vec4(layer == 3 ? relit : vec3(0.0), 1.0);
 #else
     o_relit = vec4(relit / 255.0, 1.0);

@@ -32,7 +32,8 @@ uniform float u_slot;         // the emitter's light slot
 uniform float u_output_scale;
 layout(location = 0) out vec4 o_color;
 #if defined RELIT_OUT
-layout(location = 1) out vec4 o_relit;
+#include "relit.glsl"
+layout(location = 1) out vec4 o_relit;  // unclipped codes (relit.glsl)
 layout(location = 2) out vec4 o_layer;  // the glare layer: the shells' own codes
 #endif
 #else
@@ -60,7 +61,7 @@ void main() {
                        normalize(p - u_sphere.xyz), vec2(0.0), int(u_slot + 0.5));
     o_color = vec4(relit * u_output_scale, 1.0);
 #if defined RELIT_OUT
-    o_relit = vec4(relit, 1.0);
+    o_relit = vec4(relit / RELIT_RANGE, 1.0);
     o_layer = vec4(relit, 1.0);
 #endif
 #else
