@@ -52,10 +52,10 @@ vec2 tile_uv(float tile, vec2 st, float res) {
     return (cell * u_atlas.y + texel) / u_atlas.zw;
 }
 
-float visibility(int i, vec3 p, vec3 n, vec3 lp) {
+// `dist`: |p − lp|, which the caller has
+float visibility(int i, vec3 p, vec3 n, vec3 lp, float dist) {
     vec4 s = u_lights[i * 7 + 5];
     vec4 z = u_lights[i * 7 + 6];
-    float dist = length(p - lp);
     // the size of one shadow texel at this distance sets the normal offset and bias
     float texel = dist * (SHADOW_OF(i) == 1 ? 2.0 * z.y : (SHADOW_OF(i) == 2 ? 2.0 : 4.0)) / z.w;
     vec3 q = p + n * (1.5 * texel);
@@ -157,7 +157,7 @@ vec3 light_term(int i, vec3 p, vec3 n, int own) {
     if (!inside) {
         if (KIND_OF(i) == 2) e *= s.y;
 #if defined HAS_SHADOWS
-        if (SHADOW_OF(i) > 0 && d > pr.w) e *= visibility(i, p, n, pr.xyz);
+        if (SHADOW_OF(i) > 0 && d > pr.w) e *= visibility(i, p, n, pr.xyz, d);
 #endif
     }
     return e * u_lights[i * 7 + 1].rgb;
