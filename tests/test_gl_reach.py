@@ -102,6 +102,7 @@ def test_cleared_bits_are_lights_that_add_nothing(gl: GlContext, demo: Path) -> 
     with GlEngine(bundle, GpuSettings(light_reach=0.5), context=gl) as engine:
         gpu = engine.gpu
         lights = list(state.lights)
+        assert gpu.reach is not None
         masks = gpu.reach.masks(
             lights,
             gpu.anchor,

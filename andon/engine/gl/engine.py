@@ -577,7 +577,7 @@ class GlEngine:
         self._last_frame = (cameras, slot_lights, w, h)
         if self.settings.forward:
             masks = None
-            if live and self.settings.light_reach > 0:
+            if live and self.gpu.reach is not None:
                 masks = self.gpu.reach.masks(
                     live, self.gpu.anchor, self._peak, self._ies_band, self._cull_lux
                 )

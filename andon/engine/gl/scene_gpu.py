@@ -215,11 +215,13 @@ class SceneGpu:
         self.vbo = self._keep(ctx.buffer(rows.tobytes()))
         self.n_vertices = len(rows)
         self.shadow_vbo = self._keep(ctx.buffer(shadow_positions.tobytes()))
-        # which per-pixel lights can reach each surface triangle (reach.py)
+        # which per-pixel lights can reach each surface triangle (reach.py), when asked for
         first, count = self.layer_range(int(LAYER_SURFACE))
         self.surface_triangles = (first // 3, count // 3)  # (first triangle, count)
-        surface = rows[first : first + count].reshape(-1, 3, rows.shape[1]).astype(np.float64)
-        self.reach = LightReach(surface[:, :, :3], surface[:, 0, 3:6])
+        self.reach: LightReach | None = None
+        if settings.forward and settings.light_reach > 0:
+            surface = rows[first : first + count].reshape(-1, 3, rows.shape[1]).astype(np.float64)
+            self.reach = LightReach(surface[:, :, :3], surface[:, 0, 3:6])
         self._paraboloid_vbo: Any = None
         self.materials = [m.response for m in scene.materials]
         self.response_uniform, lut_rows = self._responses()
