@@ -5,6 +5,7 @@ explained as a geometric edge or a shadow-map edge (`andon.engine.agreement`).""
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -629,7 +630,8 @@ def test_demo_scene_agrees_for_both_eyes(gl: GlContext, tmp_path: Path) -> None:
 
 def test_forward_and_deferred_paths_agree_on_every_pixel(gl: GlContext, tmp_path: Path) -> None:
     """The forward path (depth pre-pass, shading while rasterising, glare only around the
-    emitters) and the G-buffer path compute the same formula: within 1 code everywhere, on
+    emitters) and the G-buffer path compute the same formula: within 1 code everywhere but
+    on a few silhouette pixels of closed parts, on
     the demo scene with every feature — table and power materials, CG objects, the shell and
     its glare, IES, shadows, the baked lantern, the illuminance map — still and moving."""
     from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
@@ -649,8 +651,14 @@ def test_forward_and_deferred_paths_agree_on_every_pixel(gl: GlContext, tmp_path
             a = forward.relight(views, state)
             b = deferred.relight(views, state)
             assert forward.stats.glare, "the fairy's glare is in view"
-            for x, y in zip(a, b, strict=True):
-                assert np.abs(x.astype(int) - y.astype(int)).max() <= 1
+            for x, y, v, r in zip(a, b, views, ref.relight(views, state), strict=True):
+                # the forward passes leave out the back faces of closed parts (solids.py):
+                # a pixel centre exactly on such a part's silhouette, which the fill rule
+                # gives to the back face, may then show what lies behind — an edge pixel
+                agree = compare(x, replace(r, image=y), v, state, ref)
+                assert agree.off_pixels == agree.geometric_edge_off, agree
+                assert agree.off_pixels <= 2e-4 * x.shape[0] * x.shape[1], agree
+                assert agree.interior_max <= 1, agree
 
 
 def test_close_is_idempotent_and_thread_checked(gl: GlContext, make_bundle: BundleMaker) -> None:

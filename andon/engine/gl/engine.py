@@ -581,6 +581,7 @@ class GlEngine:
                 masks = self.gpu.reach.masks(
                     live, self.gpu.anchor, self._peak, self._ies_band, self._cull_lux
                 )
+            self.forward.hold(len(cameras))
             programs = self.forward.programs(defines, masks)
             self.forward.depth_prepass(cameras, t["depth_fbo"], w, h)
             t3 = self._sync()

@@ -31,7 +31,7 @@ from andon.engine.gl.reach import group_order
 from andon.engine.gl.scene_gpu import SceneGpu
 from andon.engine.gl.shaders import build_program
 
-Draw = tuple[Any, Any, int, int]  # program, vertex array, first vertex (or index), count
+Draw = tuple[Any, Any, int]  # program, vertex array, index of its run of triangles
 
 # colour masks of a glare frame's framebuffer (8-bit codes, unclipped codes, glare layer)
 _ON, _OFF = (True, True, True, True), (False, False, False, False)
@@ -73,13 +73,17 @@ class ForwardPath:
         self.default_material = default_material
         self.glare_pass = glare
         self._cache: dict[tuple[Any, ...], tuple[Any, Any]] = {}
-        # the frame's triangle order (grouped by light mask, reach.py) for the pre-pass, and
-        # reversed for the shading pass's ties; rewritten only when the masks change
-        n = gpu.n_vertices
-        self._order_ibo = ctx.buffer(reserve=4 * n)
-        self._reversed_ibo = ctx.buffer(reserve=4 * n)
+        # the frame's triangle order (grouped by light mask, reach.py), and each view's part
+        # of it without the back faces it cannot see (solids.py): in order for the
+        # pre-pass, reversed for the shading pass's ties, the views one after another
+        self._views_held = 0
+        self._order_ibo: Any = None
+        self._reversed_ibo: Any = None
         self._arranged: bytes | None = b"unset"
+        self._order = np.zeros(0, dtype=np.int64)
         self._runs: list[tuple[int, int, int, int]] = []
+        # per view: (first triangle of its part, its length, each run's (start, count))
+        self._view_runs: list[tuple[int, int, NDArray[np.int64]]] = []
 
     def _program(self, name: str, defines: dict[str, Any]) -> tuple[Any, Any]:
         key = (name, *sorted(defines.items()))
@@ -98,6 +102,8 @@ class ForwardPath:
             # a variant may not read every attribute (CG objects have no lightmap uv); the
             # shading groups draw over the reversed order, the pre-pass over the order
             ibo = {"forward.glsl": self._reversed_ibo, "depth.glsl": self._order_ibo}.get(name)
+            if name in ("forward.glsl", "depth.glsl") and ibo is None:
+                raise RuntimeError("ForwardPath.hold(views) must come first")
             vao = self.ctx.vertex_array(prog, layout, ibo, 4, skip_errors=True)
             self._cache[key] = (prog, vao)
         return self._cache[key]
@@ -118,6 +124,17 @@ class ForwardPath:
             self._background(base, glare),
         )
 
+    def hold(self, views: int) -> None:
+        """Make the order buffers hold `views` views (programs are rebuilt when they grow)."""
+        if views <= self._views_held:
+            return
+        if self._order_ibo is not None:
+            self.release()
+        n = self.gpu.n_vertices * max(views, 2)
+        self._order_ibo = self.ctx.buffer(reserve=4 * n)
+        self._reversed_ibo = self.ctx.buffer(reserve=4 * n)
+        self._views_held = max(views, 2)
+
     def _arrange(self, masks: NDArray[np.int64] | None) -> None:
         """Order the triangles by (group, light mask) for this frame's draws."""
         key = None if masks is None else masks.tobytes()
@@ -128,18 +145,37 @@ class ForwardPath:
         if masks is not None:
             first, count = self.gpu.surface_triangles
             mask[first : first + count] = masks
-        order, self._runs = group_order(self.gpu.triangle_group, mask)
-        corners = (3 * order[:, None] + np.arange(3)).astype(np.int32)
-        self._order_ibo.write(corners.tobytes())
-        self._reversed_ibo.write(np.ascontiguousarray(corners[::-1]).tobytes())
+        self._order, self._runs = group_order(self.gpu.triangle_group, mask)
         self._arranged = key
+
+    def _cull(self, cameras: Sequence[Camera]) -> None:
+        """Each view's part of the order: without the back faces of closed parts it is
+        outside of (solids.py)."""
+        solids = self.gpu.solids
+        starts = np.array([r[2] for r in self._runs], dtype=np.int64)
+        order_parts, reversed_parts = [], []
+        self._view_runs = []
+        base = 0
+        for cam in cameras:
+            eye = np.asarray(cam.view.pose.position, dtype=np.float64) - self.gpu.anchor
+            kept = ~solids.hidden(eye)[self._order]
+            before = np.concatenate([[0], np.cumsum(kept)])
+            counts = before[starts + np.array([r[3] for r in self._runs])] - before[starts]
+            part = self._order[kept]
+            self._view_runs.append((base, len(part), np.stack([before[starts], counts], 1)))
+            corners = (3 * part[:, None] + np.arange(3)).astype(np.int32)
+            order_parts.append(corners)
+            reversed_parts.append(corners[::-1])
+            base += len(part)
+        self._order_ibo.write(np.ascontiguousarray(np.concatenate(order_parts)).tobytes())
+        self._reversed_ibo.write(np.ascontiguousarray(np.concatenate(reversed_parts)).tobytes())
 
     def _groups(self, base: dict[str, Any]) -> list[Draw]:
         """The shading draws, in the reverse of the pre-pass's order."""
         keys = list(self.gpu.draws)
-        n_tri = self.gpu.n_vertices // 3
         draws: list[Draw] = []
-        for group, mask, first, count in reversed(self._runs):
+        for run in reversed(range(len(self._runs))):
+            group, mask, _, _ = self._runs[run]
             layer, table, closed = keys[group]
             d = dict(base, LAYER=layer, HAS_TABLE=table)
             d["ONLY_TABLES"] = self.gpu.only_tables[keys[group]]
@@ -148,7 +184,7 @@ class ForwardPath:
             if mask >= 0:
                 d["SLOT_MASK"] = mask
             prog, vao = self._program("forward.glsl", d)
-            draws.append((prog, vao, 3 * (n_tri - first - count), 3 * count))
+            draws.append((prog, vao, run))
         return draws
 
     def _background(self, base: dict[str, Any], relit_out: bool) -> tuple[Any, Any]:
@@ -174,11 +210,13 @@ class ForwardPath:
         ctx.enable(ctx.DEPTH_TEST)
         ctx.depth_func = "<"
         ctx.disable(ctx.CULL_FACE)
+        self._cull(cameras)
         prog, vao = self._program("depth.glsl", {})
         for i, cam in enumerate(cameras):
             fbo.viewport = (i * w, 0, w, h)
             geometry_uniforms(prog, cam)
-            vao.render()
+            first, length, _ = self._view_runs[i]
+            vao.render(first=3 * first, vertices=3 * length)
 
     def shade(
         self,
@@ -205,14 +243,23 @@ class ForwardPath:
         if glare:
             fbo.color_mask = _FINAL_AND_RELIT
         # each program draws every view before the next is bound: half the program changes
-        for prog, vao, first, count in [*programs.reversed_groups, (*programs.background, 0, 3)]:
+        for prog, vao, run in [*programs.reversed_groups, (*programs.background, -1)]:
             for i, cam in enumerate(cameras):
+                if run >= 0:
+                    # run `run` of view i's part, in that part's reversed order
+                    first, length, runs = self._view_runs[i]
+                    start, count = (int(x) for x in runs[run])
+                    if count == 0:
+                        continue
+                    span = (3 * (first + length - start - count), 3 * count)
+                else:
+                    span = (0, 3)
                 fbo.viewport = (i * w, 0, w, h)
                 if "u_clip_from_anchor" in prog:  # not the background's
                     geometry_uniforms(prog, cam)
                 if "u_inv_exposure" in prog:  # CG objects do not read the capture
                     prog["u_inv_exposure"].value = 1.0 / cam.view.exposure
-                vao.render(first=first, vertices=count)
+                vao.render(first=span[0], vertices=span[1])
         if glare:
             fbo.color_mask = _ALL
         # shells are not in the pre-pass: they write their depth over what they hide
@@ -278,5 +325,9 @@ class ForwardPath:
             vao.release()
             prog.release()
         self._cache.clear()
-        self._order_ibo.release()
-        self._reversed_ibo.release()
+        if self._order_ibo is not None:
+            self._order_ibo.release()
+            self._reversed_ibo.release()
+            self._order_ibo = self._reversed_ibo = None
+        self._views_held = 0
+        self._arranged = b"unset"

@@ -44,7 +44,7 @@ ANGLE_MARGIN = 1e-4
 PLANE_MARGIN = 1e-5
 
 
-def _components(tri: NDArray[np.float32]) -> NDArray[np.int64]:
+def components(tri: NDArray[np.float32]) -> NDArray[np.int64]:
     """Label of each triangle's edge-connected part (edges matched by exact positions)."""
     m = len(tri)
     ends = np.stack([tri, np.roll(tri, -1, axis=1)], axis=2)  # (m, 3 edges, 2 ends, 3)
@@ -111,7 +111,7 @@ def split_on_grid(rows: NDArray[np.float32], cell: float, layer: float) -> NDArr
         return rows
     pos = tri[mine, :, :3].astype(np.float64)
     area = 0.5 * np.linalg.norm(np.cross(pos[:, 1] - pos[:, 0], pos[:, 2] - pos[:, 0]), axis=1)
-    labels = _components(np.ascontiguousarray(tri[mine, :, :3]))
+    labels = components(np.ascontiguousarray(tri[mine, :, :3]))
     big_parts = np.unique(labels[area > 0.5 * cell * cell])
     lo, hi = pos.min(axis=1), pos.max(axis=1)
     split = np.isin(labels, big_parts) & ((hi - lo) > cell).any(axis=1)

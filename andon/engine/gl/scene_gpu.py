@@ -18,6 +18,7 @@ from andon.engine.bundle import Geometry, SceneBundle
 from andon.engine.errors import InputError
 from andon.engine.gl.cameras import TriangleBounds
 from andon.engine.gl.reach import LightReach, split_on_grid
+from andon.engine.gl.solids import Solids
 from andon.engine.lightmap import triangle_atlas
 from andon.engine.response import LinearResponse, PowerResponse, TableResponse
 
@@ -215,6 +216,10 @@ class SceneGpu:
         self.vbo = self._keep(ctx.buffer(rows.tobytes()))
         self.n_vertices = len(rows)
         self.shadow_vbo = self._keep(ctx.buffer(shadow_positions.tobytes()))
+        # closed parts, whose back faces a viewpoint outside them cannot see (solids.py):
+        # of the drawn triangles, and of the shadow maps' (a light is a viewpoint too)
+        self.solids = Solids(np.ascontiguousarray(rows[:, :3]).reshape(-1, 3, 3))
+        self.shadow_solids = Solids(shadow_positions.reshape(-1, 3, 3))
         # which per-pixel lights can reach each surface triangle (reach.py), when asked for
         first, count = self.layer_range(int(LAYER_SURFACE))
         self.surface_triangles = (first // 3, count // 3)  # (first triangle, count)

@@ -120,6 +120,10 @@ class ShadowAtlas:
         # its tiles still hold its key, whatever other lights were drawn since
         self._content: list[tuple[Any, int, int] | None] = []
         self._programs: dict[bool, tuple[Any, Any]] = {}
+        # a light's perspective tiles leave out the back faces of closed parts it is outside
+        # of (solids.py), over an index buffer per light slot: written when the light is
+        # drawn, which happens at most once a frame, so no pending draw still reads it
+        self._slot_draws: dict[int, tuple[Any, Any]] = {}
         self.renders = 0  # tiles rendered since creation (tests and the bench read it)
 
     def _program(self, paraboloid: bool) -> tuple[Any, Any]:
@@ -264,6 +268,9 @@ class ShadowAtlas:
             views = [(np.array([bx, by, ax]), None), (np.array([bx, -by, -ax]), None)]
         paraboloid = slot.kind == SHADOW_PARABOLOID
         prog, vao = self._program(paraboloid)
+        count = -1
+        if not paraboloid and self.gpu.shadow_solids.any:
+            vao, count = self._front_faces(first_tile, rel, prog)
         prog["u_anchor_to_origin"].value = (0.0, 0.0, 0.0)
         if paraboloid:  # perspective tiles store window depth: no light position, no far
             prog["u_light"].value = tuple(rel.astype(np.float32))
@@ -282,11 +289,30 @@ class ShadowAtlas:
             else:
                 clip = proj @ _view(rows, rel)
                 prog["u_clip_from_origin"].write(clip.T.astype(np.float32).tobytes())
-            vao.render()
+            vao.render(vertices=count)
             self.renders += 1
         return slot
 
+    def _front_faces(
+        self, first_tile: int, light_rel: NDArray[np.float64], prog: Any
+    ) -> tuple[Any, int]:
+        """A vertex array over the shadow geometry without the back faces the light at
+        `light_rel` (anchor-relative) cannot see, and its vertex count."""
+        if first_tile not in self._slot_draws:
+            n = self.gpu.shadow_vbo.size // 12
+            ibo = self.ctx.buffer(reserve=4 * n)
+            fmt = [(self.gpu.shadow_vbo, "3f", "in_position")]
+            self._slot_draws[first_tile] = (ibo, self.ctx.vertex_array(prog, fmt, ibo, 4))
+        ibo, vao = self._slot_draws[first_tile]
+        tri = np.flatnonzero(~self.gpu.shadow_solids.hidden(light_rel))
+        ibo.write((3 * tri[:, None] + np.arange(3)).astype(np.int32).tobytes())
+        return vao, 3 * len(tri)
+
     def release(self) -> None:
+        for ibo, vao in self._slot_draws.values():
+            vao.release()
+            ibo.release()
+        self._slot_draws.clear()
         for prog, vao in self._programs.values():
             vao.release()
             prog.release()
