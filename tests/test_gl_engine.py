@@ -24,6 +24,7 @@ from andon.engine.lighting import (
     PointLight,
     SpotLight,
 )
+from andon.engine.photometry import axial_ies_text
 from andon.engine.reference import ReferenceRelighter, View
 from tests.conftest import BundleMaker, box, linear_material, plane
 
@@ -338,17 +339,7 @@ def test_axial_ies_with_few_angles_is_compiled_in_and_agrees(
     # polar angles 90–180°: dark up to 90°, lit (and not zero) from it on
     angles = np.arange(90.0, 181.0, 15.0)
     cd = [200.0, 260.0, 330.0, 400.0, 450.0, 490.0, 500.0]
-    lines = [
-        "IESNA:LM-63-2002",
-        "[TEST] few angles",
-        "TILT=NONE",
-        f"1 -1 1 {len(angles)} 1 1 2 0.1 0.1 0.0",
-        "1.0 1.0 15",
-        " ".join(f"{a:g}" for a in angles),
-        "0",
-        " ".join(f"{c:g}" for c in cd),
-    ]
-    (scene.parent / "few.ies").write_text("\r\n".join(lines) + "\r\n", newline="")
+    (scene.parent / "few.ies").write_text(axial_ies_text(angles, cd), newline="")
     state = LightingState(
         lights=(
             PointLight(

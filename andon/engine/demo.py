@@ -33,6 +33,7 @@ from andon.engine.lighting import (
 )
 from andon.engine.lightmap import atlas_uv, dilate, rasterize_texels
 from andon.engine.meshes import write_ply
+from andon.engine.photometry import axial_ies_text
 from andon.engine.raycast import RayCaster
 from andon.engine.response import LinearResponse, PowerResponse, RgbResponse, TableResponse
 from andon.engine.scene import (
@@ -210,19 +211,12 @@ def downlight_ies(peak_cd: float = 800.0) -> str:
     angles = np.arange(0.0, 90.1, 5.0)
     cd = peak_cd * np.cos(np.radians(angles)) ** 1.5
     cd[-1] = 0.0
-    lines = [
-        "IESNA:LM-63-2002",
+    keywords = (
         "[TEST] andon demo (generated)",
         "[MANUFAC] andon",
         "[LUMINAIRE] demo downlight, I = peak cos^1.5",
-        "TILT=NONE",
-        f"1 -1 1 {len(angles)} 1 1 2 0.1 0.1 0.0",
-        "1.0 1.0 15",
-        " ".join(f"{a:g}" for a in angles),
-        "0",
-        " ".join(f"{c:.3f}" for c in cd),
-    ]
-    return "\r\n".join(lines) + "\r\n"
+    )
+    return axial_ies_text(angles, np.round(cd, 3), keywords)
 
 
 def _rig() -> CameraRig:

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import math
 import os
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cached_property
 from types import MappingProxyType
@@ -616,6 +616,27 @@ def _trapezoid_weights(nodes: F64) -> F64:
 
 
 # ------------------------------------------------------------------ file loading
+
+
+def axial_ies_text(
+    angles_deg: ArrayLike, candela: ArrayLike, keywords: Sequence[str] = ("[TEST] andon",)
+) -> str:
+    """LM-63-2002 file text of an axially symmetric type C distribution: `candela` (cd) at
+    the polar `angles_deg` (0–90 or 0–180, or 90–180), absolute photometry, with the
+    keyword lines `keywords` (e.g. "[MANUFAC] …"), CRLF line ends."""
+    a = np.asarray(angles_deg, dtype=np.float64).ravel()
+    c = np.asarray(candela, dtype=np.float64).ravel()
+    lines = [
+        "IESNA:LM-63-2002",
+        *keywords,
+        "TILT=NONE",
+        f"1 -1 1 {len(a)} 1 1 2 0.1 0.1 0.0",
+        "1.0 1.0 15",
+        " ".join(f"{x:g}" for x in a),
+        "0",
+        " ".join(f"{x:.6g}" for x in c),
+    ]
+    return "\r\n".join(lines) + "\r\n"
 
 
 def load_ies(path: str | os.PathLike[str]) -> Photometry:
