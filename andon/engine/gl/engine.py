@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -76,10 +76,13 @@ TEXTURE_UNITS = {
 
 
 def _slot_defines(
-    lights: Sequence[AnyLight], shadow_slots: dict[str, Any], bundle: SceneBundle
+    lights: Sequence[AnyLight],
+    shadow_slots: dict[str, Any],
+    ies_use: Callable[[str], tuple[str, str | None]],
 ) -> dict[str, str]:
     """Each slot's light kind, shadow kind and IES use as shader defines (lights.glsl), and
-    the compiled-in curves of axially symmetric IES files with few polar angles."""
+    the compiled-in curves of axially symmetric IES files with few polar angles;
+    `ies_use(file)`: that file's SLOT_IES code and curve (`_ies_kind`)."""
     if not lights:
         return {}
     kinds, shadows, ies = [], [], []
@@ -91,12 +94,10 @@ def _slot_defines(
         if light.ies is None:
             ies.append("0")
             continue
-        phot = bundle.photometry(light.ies)
-        axial = phot.photometric_type == "C" and phot.symmetry == "axial"
-        curve = _ies_curve(phot) if axial else None
+        code, curve = ies_use(light.ies)
         if curve is not None:
             curves[i] = curve
-        ies.append("3" if curve is not None else ("2" if axial else "1"))
+        ies.append(code)
     out = {
         "SLOT_KINDS": ", ".join(kinds),
         "SLOT_SHADOWS": ", ".join(shadows),
@@ -110,6 +111,14 @@ def _slot_defines(
             chain = f"((i) == {i} ? IES_F{i}(t) : {chain})"
         out["IES_CURVE(i, t)"] = chain
     return out
+
+
+def _ies_kind(phot: Any) -> tuple[str, str | None]:
+    """An IES file's SLOT_IES code (lights.glsl: 1 a table, 2 axially symmetric, 3 the
+    same with its curve compiled in) and that curve's GLSL (`_ies_curve`) or None."""
+    axial = phot.photometric_type == "C" and phot.symmetry == "axial"
+    curve = _ies_curve(phot) if axial else None
+    return ("3" if curve is not None else ("2" if axial else "1")), curve
 
 
 def _ies_curve(phot: Any) -> str | None:
@@ -222,6 +231,7 @@ class GlEngine:
         # lights adding less than this anywhere are skipped (culling.py)
         self._cull_lux = negligible_below_lux(self.gpu.materials)
         self._ies_bands: dict[str, NDArray[np.float64]] = {}
+        self._ies_uses: dict[str, tuple[str, str | None]] = {}
         # f⁻¹(f(E estimate)) of each material, the real-illuminance estimate of shells
         e = np.asarray(self.scene.cg_real_illuminance, dtype=np.float64)[None]
         self._shell_e = [f.inverse(f.forward(e))[0] for f in self.gpu.materials]
@@ -312,6 +322,12 @@ class GlEngine:
                 continue
             kept.append(light)
         return kept, len(lights) - len(kept)
+
+    def _ies_use(self, relpath: str) -> tuple[str, str | None]:
+        """`_ies_kind` of an IES file, found once (the frame's defines ask every frame)."""
+        if relpath not in self._ies_uses:
+            self._ies_uses[relpath] = _ies_kind(self.bundle.photometry(relpath))
+        return self._ies_uses[relpath]
 
     def _ies_band(self, relpath: str) -> NDArray[np.float64]:
         """`reach.band_maxima` of an IES file's table as the shader's texture holds it."""
@@ -435,7 +451,7 @@ class GlEngine:
                 "N_LIGHTS": 1,
                 "HAS_IES": light.ies is not None,
                 "HAS_SHADOWS": bool(slots),
-                **_slot_defines([light], slots, self.bundle),
+                **_slot_defines([light], slots, self._ies_use),
             }
             if prog is None:
                 return defines
@@ -571,7 +587,7 @@ class GlEngine:
             "HAS_IES": any(x.ies for x in lights),
             "HAS_SHADOWS": bool(shadow_slots),
             "GLARE": glare,
-            **_slot_defines(slot_lights, shadow_slots, self.bundle),
+            **_slot_defines(slot_lights, shadow_slots, self._ies_use),
         }
         stats.variant = defines
         self._last_frame = (cameras, slot_lights, w, h)

@@ -80,6 +80,7 @@ class ForwardPath:
         self._order_ibo: Any = None
         self._reversed_ibo: Any = None
         self._arranged: bytes | None = b"unset"
+        self._culled: tuple[bytes | None, int] | None = None  # what _cull last wrote for
         self._order = np.zeros(0, dtype=np.int64)
         self._runs: list[tuple[int, int, int, int]] = []
         # per view: (first triangle of its part, its length, each run's (start, count))
@@ -150,9 +151,14 @@ class ForwardPath:
 
     def _cull(self, cameras: Sequence[Camera]) -> None:
         """Each view's part of the order: without the back faces of closed parts it is
-        outside of (solids.py)."""
+        outside of (solids.py). Without closed parts every view's part is the whole order,
+        rewritten only when that changes."""
         solids = self.gpu.solids
+        written = (self._arranged, len(cameras))
+        if not solids.any and self._culled == written:
+            return
         starts = np.array([r[2] for r in self._runs], dtype=np.int64)
+        ends = starts + np.array([r[3] for r in self._runs], dtype=np.int64)
         order_parts, reversed_parts = [], []
         self._view_runs = []
         base = 0
@@ -160,15 +166,16 @@ class ForwardPath:
             eye = np.asarray(cam.view.pose.position, dtype=np.float64) - self.gpu.anchor
             kept = ~solids.hidden(eye)[self._order]
             before = np.concatenate([[0], np.cumsum(kept)])
-            counts = before[starts + np.array([r[3] for r in self._runs])] - before[starts]
+            runs = np.stack([before[starts], before[ends] - before[starts]], 1)
             part = self._order[kept]
-            self._view_runs.append((base, len(part), np.stack([before[starts], counts], 1)))
+            self._view_runs.append((base, len(part), runs))
             corners = (3 * part[:, None] + np.arange(3)).astype(np.int32)
             order_parts.append(corners)
             reversed_parts.append(corners[::-1])
             base += len(part)
         self._order_ibo.write(np.ascontiguousarray(np.concatenate(order_parts)).tobytes())
         self._reversed_ibo.write(np.ascontiguousarray(np.concatenate(reversed_parts)).tobytes())
+        self._culled = written
 
     def _groups(self, base: dict[str, Any]) -> list[Draw]:
         """The shading draws, in the reverse of the pre-pass's order."""
@@ -331,3 +338,4 @@ class ForwardPath:
             self._order_ibo = self._reversed_ibo = None
         self._views_held = 0
         self._arranged = b"unset"
+        self._culled = None

@@ -55,9 +55,8 @@ class Solids:
         self.part = np.where(closed[labels], labels, -1)  # (m,) closed part or -1
         self.outward = winding * np.sign(volume)[labels][:, None]  # (m, 3)
         self.offset = np.einsum("ij,ij->i", self.outward, c64[:, 0])
-        self.scale = np.linalg.norm(self.outward, axis=1) * np.sqrt(
-            np.maximum(np.linalg.norm(winding, axis=1), 1e-300)
-        )
+        twice_area = np.linalg.norm(winding, axis=1)
+        self.scale = twice_area * np.sqrt(twice_area)  # |N| · size: `side`'s units (m³)
         lo = np.full((n_c, 3), np.inf)
         hi = np.full((n_c, 3), -np.inf)
         np.minimum.at(lo, labels, c64.min(axis=1))
