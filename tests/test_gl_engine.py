@@ -774,6 +774,32 @@ def test_cube_faces_out_of_view_are_left_out() -> None:
     assert visible_faces(light, [box_pts, -box_pts]) == {0, 1}
 
 
+def test_receiver_constants_reproduce_the_tiles_window_depth_and_texel() -> None:
+    """What lights.glsl computes a receiver's shadow lookup with equals what the tiles were
+    rendered with: window depth of `_perspective` at (1 − texel_k/2) of the axial distance,
+    a texel's size at distance 1, the spot's field; paraboloid tiles: distance / far."""
+    from andon.engine.gl.shadows import (
+        SHADOW_CUBE,
+        SHADOW_PARABOLOID,
+        SHADOW_SPOT,
+        ShadowSlot,
+        _perspective,
+    )
+
+    for kind, tan_half in ((SHADOW_SPOT, 0.7), (SHADOW_CUBE, 1.0)):
+        slot = ShadowSlot(3, kind, far=9.0, tan_half=tan_half, resolution=512, near=0.009)
+        a, b, texel_k, st_scale, half, lo, hi = slot.receiver_constants(1024)
+        assert texel_k == pytest.approx(2.0 * tan_half / 512) and st_scale == 1.0 / tan_half
+        proj = _perspective(tan_half, slot.near, slot.far)
+        for axial in (0.05, 1.0, 8.9):
+            z = proj @ np.array([0.0, 0.0, axial * (1.0 - 0.5 * texel_k), 1.0])
+            assert a - b / axial == pytest.approx(0.5 * z[2] / z[3] + 0.5, abs=1e-12)
+        # the 2×2 footprint stays inside the tile's 512 texels of its 1024-texel cell
+        assert (half, lo, hi) == (256 / 1024, 0.5 / 1024, 511.5 / 1024)
+    slot = ShadowSlot(0, SHADOW_PARABOLOID, far=9.0, tan_half=1.0, resolution=256, near=0.0)
+    assert slot.receiver_constants(256)[:3] == (1.0 / 9.0, 0.0, 4.0 / 256)
+
+
 def test_moving_cube_maps_render_only_faces_in_view_and_change_nothing(
     gl: GlContext, tmp_path: Path
 ) -> None:

@@ -58,6 +58,8 @@ from andon.engine.photometry import IES_ANGLE_TOLERANCE
 from andon.engine.reference import View
 
 KIND_CODE = {"point": 0.0, "spot": 1.0, "emitter": 2.0}
+# vec4 rows per light slot in `u_lights` (lights.glsl LIGHT_ROWS)
+LIGHT_ROWS = 8
 # one texture unit per sampler name, the same in every program, so a frame binds each
 # texture once and every pass of the frame finds it
 TEXTURE_UNITS = {
@@ -347,7 +349,7 @@ class GlEngine:
     def _light_uniforms(
         self, lights: list[AnyLight], origin: NDArray[np.float64], slots: dict[str, Any]
     ) -> NDArray[np.float32]:
-        out = np.zeros((len(lights) * 7, 4), dtype=np.float64)
+        out = np.zeros((len(lights) * LIGHT_ROWS, 4), dtype=np.float64)
         for i, light in enumerate(lights):
             basis = photometric_frame(light.direction, light.roll)
             rel = np.asarray(light.position, dtype=np.float64) - origin
@@ -357,29 +359,29 @@ class GlEngine:
                 scale = peak if light.intensity is None else float(light.intensity)
             else:
                 layer, scale = -1.0, float(light.intensity or 0.0)
-            cos_in = cos_out = 0.0
+            cos_in = cos_out = cone = 0.0
             if isinstance(light, SpotLight):
                 cos_in = math.cos(math.radians(light.inner_angle))
                 cos_out = math.cos(math.radians(light.outer_angle))
+                # 0: a hard cone edge (inner = outer); otherwise the smoothstep's slope
+                cone = 1.0 / (cos_in - cos_out) if cos_in - cos_out > 1e-12 else 0.0
             slot = slots.get(light.id)
-            out[i * 7 + 0] = (*rel, light.radius)
-            out[i * 7 + 1] = (*light.color, scale)
-            out[i * 7 + 2] = (*basis[:, 2], KIND_CODE[light.kind])
-            out[i * 7 + 3] = (*basis[:, 0], cos_in)
-            out[i * 7 + 4] = (*basis[:, 1], cos_out)
+            row = out[i * LIGHT_ROWS : (i + 1) * LIGHT_ROWS]
+            row[0] = (*rel, light.radius)
+            row[1] = (*light.color, scale)
+            row[2] = (*basis[:, 2], KIND_CODE[light.kind])
+            row[3] = (*basis[:, 0], cos_in)
+            row[4] = (*basis[:, 1], cos_out)
             t = light.transparency if isinstance(light, Emitter) else 1.0
-            out[i * 7 + 5] = (
+            row[5] = (
                 layer,
                 t,
                 -1.0 if slot is None else float(slot.first_tile),
                 0.0 if slot is None else float(slot.kind),
             )
-            out[i * 7 + 6] = (
-                0.0 if slot is None else slot.far,
-                0.0 if slot is None else slot.tan_half,
-                0.0 if slot is None else slot.near,
-                0.0 if slot is None else float(slot.resolution),
-            )
+            shadow = (0.0,) * 7 if slot is None else slot.receiver_constants(self.shadows.res)
+            row[6] = shadow[:4]
+            row[7] = (cone, *shadow[4:])
         return out.astype(np.float32)
 
     @staticmethod
@@ -560,7 +562,7 @@ class GlEngine:
         shadowed = [x for x in lights if x.shadows]
         before = self.shadows.renders
         frusta = [frustum_corners(c) for c in cameras] if self.settings.shadow_view_faces else None
-        shadow_slots = self.shadows.update(shadowed, frusta)
+        shadow_slots = self.shadows.update(shadowed, frusta, spheres)
         stats.shadow_tiles_rendered = self.shadows.renders - before
         folded = self._folded_baked(state)
         stats.baked_folded = folded is not None
@@ -719,7 +721,7 @@ class GlEngine:
             uniforms = self._light_uniforms(slot_lights, origin, shadow_slots)
             for i, light in enumerate(slot_lights):
                 if light not in lit:
-                    uniforms[i * 7 + 1, 3] = 0.0
+                    uniforms[i * LIGHT_ROWS + 1, 3] = 0.0
             u["u_lights"] = uniforms.tobytes()
             shell_e = np.zeros((len(slot_lights), 3), dtype=np.float32)
             for i, light in enumerate(slot_lights):

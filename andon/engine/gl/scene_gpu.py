@@ -19,6 +19,7 @@ from andon.engine.errors import InputError
 from andon.engine.gl.cameras import TriangleBounds
 from andon.engine.gl.reach import LightReach, split_on_grid
 from andon.engine.gl.solids import Solids
+from andon.engine.gl.supporting import SupportingFaces
 from andon.engine.lightmap import triangle_atlas
 from andon.engine.response import LinearResponse, PowerResponse, TableResponse
 
@@ -220,6 +221,8 @@ class SceneGpu:
         # of the drawn triangles, and of the shadow maps' (a light is a viewpoint too)
         self.solids = Solids(np.ascontiguousarray(rows[:, :3]).reshape(-1, 3, 3))
         self.shadow_solids = Solids(shadow_positions.reshape(-1, 3, 3))
+        # faces in the scene's supporting planes shadow nothing from a light inside them
+        self.shadow_supporting = SupportingFaces(shadow_positions.reshape(-1, 3, 3))
         # which per-pixel lights can reach each surface triangle (reach.py), when asked for
         first, count = self.layer_range(int(LAYER_SURFACE))
         self.surface_triangles = (first // 3, count // 3)  # (first triangle, count)

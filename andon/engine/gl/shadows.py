@@ -85,6 +85,31 @@ class ShadowSlot:
     resolution: int  # texels a side of each of its tiles (≤ the atlas's tile size)
     near: float
 
+    def receiver_constants(self, tile_size: int) -> tuple[float, ...]:
+        """What a receiver needs of this slot (lights.glsl `visibility`), worked out once
+        here rather than per pixel: (depth_a, depth_b, texel_k, st_scale) and (texel
+        offset and clamp range of a tile's filter footprint, in units of the atlas's
+        `tile_size`: half_res, lo, hi).
+
+        texel_k is one shadow texel's size per metre of distance from the light. A receiver
+        at distance `dist` is compared half a texel (at that distance) nearer the light:
+        at (1 − texel_k / 2) of its distance. Perspective tiles store window depth
+        a − b / axial, axial the distance along the tile's forward axis, so with that
+        factor folded in: depth_a − depth_b / axial. Paraboloid tiles store distance / far:
+        depth_a = 1 / far."""
+        res = float(self.resolution)
+        if self.kind == SHADOW_PARABOLOID:
+            texel_k = 4.0 / res
+            depth_a, depth_b, st_scale = 1.0 / self.far, 0.0, 1.0
+        else:
+            texel_k = (2.0 * self.tan_half if self.kind == SHADOW_SPOT else 2.0) / res
+            f, n = self.far, self.near
+            depth_a = f / (f - n)
+            depth_b = f * n / ((f - n) * (1.0 - 0.5 * texel_k))
+            st_scale = 1.0 / self.tan_half
+        t = float(tile_size)
+        return (depth_a, depth_b, texel_k, st_scale, 0.5 * res / t, 0.5 / t, (res - 0.5) / t)
+
 
 def _perspective(tan_half: float, near: float, far: float) -> NDArray[np.float64]:
     return np.array(
@@ -161,19 +186,23 @@ class ShadowAtlas:
 
     @property
     def atlas_uniform(self) -> tuple[float, float, float, float]:
-        return (
-            float(self.cols),
-            float(self.res),
-            float(self.cols * self.res),
-            float(self.rows * self.res),
-        )
+        """lights.glsl `u_atlas`: (columns, 1 / columns, 1 / rows, 0)."""
+        return (float(self.cols), 1.0 / self.cols, 1.0 / self.rows, 0.0)
 
     def update(
-        self, lights: list[AnyLight], frusta: list[NDArray[np.float64]] | None = None
+        self,
+        lights: list[AnyLight],
+        frusta: list[NDArray[np.float64]] | None = None,
+        shells: list[tuple[NDArray[np.float64], float]] | None = None,
     ) -> dict[str, ShadowSlot]:
         """Slots for every shadow-casting light, re-rendering only lights that changed.
         `frusta` ((8, 3) world corners of each view's frustum): cube maps at the moving
-        resolution render only the faces these can see (None: every face)."""
+        resolution render only the faces these can see (None: every face). `shells`
+        (world centre, radius of each enabled emitter's shell): receivers off the scene's
+        geometry, which decide the faces that shadow nothing (supporting.py)."""
+        rel_shells = [
+            (np.asarray(c, dtype=np.float64) - self.gpu.anchor, r) for c, r in shells or []
+        ]
         need = sum(self._tiles(light) for light in lights)
         if need == 0:
             return {}
@@ -184,7 +213,8 @@ class ShadowAtlas:
         moving = min(self.settings.shadow_moving_resolution or full, full)
         upgraded = False
         for light in lights:
-            key = self._key(light)
+            idle = self._idle(light, rel_shells)
+            key = (*self._key(light), idle.tobytes())
             n = self._tiles(light)
             held = self._content[tile : tile + n]
             if held == [(key, k, full) for k in range(n)]:
@@ -201,14 +231,14 @@ class ShadowAtlas:
                 if upgraded:
                     slots[light.id] = self._slot(light, tile, moving)
                 else:
-                    slots[light.id] = self._render(light, tile, full, set(range(n)))
+                    slots[light.id] = self._render(light, tile, full, set(range(n)), idle)
                     self._content[tile : tile + n] = [(key, k, full) for k in range(n)]
                     upgraded = True
             else:
                 # moved (or a view turned to faces not drawn yet): the faces in view
                 todo = {k for k in faces if held[k] != (key, k, moving)}
                 stale = {k for k, h in enumerate(held) if h is None or h[0] != key}
-                slots[light.id] = self._render(light, tile, moving, todo)
+                slots[light.id] = self._render(light, tile, moving, todo, idle)
                 for k in range(n):
                     if k in todo:
                         self._content[tile + k] = (key, k, moving)
@@ -229,6 +259,15 @@ class ShadowAtlas:
             cone,
         )
 
+    def _idle(
+        self, light: AnyLight, shells: list[tuple[NDArray[np.float64], float]]
+    ) -> NDArray[np.bool_]:
+        """Which supporting faces (supporting.py) the light's perspective tiles leave out."""
+        faces = self.gpu.shadow_supporting
+        if not faces.any or self._tiles(light) == 2:  # dual-paraboloid tiles draw them all
+            return np.zeros(len(faces.index), dtype=bool)
+        return faces.idle(np.asarray(light.position, dtype=np.float64) - self.gpu.anchor, shells)
+
     def _slot(self, light: AnyLight, first_tile: int, resolution: int) -> ShadowSlot:
         far = self._far(np.asarray(light.position, dtype=np.float64))
         near = max(light.radius, far * SHADOW_NEAR_RATIO)
@@ -243,9 +282,15 @@ class ShadowAtlas:
         return float(np.linalg.norm(corners - lp, axis=1).max()) * 1.01 + 1e-6
 
     def _render(
-        self, light: AnyLight, first_tile: int, resolution: int, faces: set[int]
+        self,
+        light: AnyLight,
+        first_tile: int,
+        resolution: int,
+        faces: set[int],
+        idle: NDArray[np.bool_],
     ) -> ShadowSlot:
-        """Render the tiles `faces` (indices among the light's tiles) of `light`."""
+        """Render the tiles `faces` (indices among the light's tiles) of `light`, without
+        the supporting faces `idle` (`_idle`)."""
         anchor = self.gpu.anchor
         lp = np.asarray(light.position, dtype=np.float64)
         basis = photometric_frame(light.direction, light.roll)
@@ -269,8 +314,8 @@ class ShadowAtlas:
         paraboloid = slot.kind == SHADOW_PARABOLOID
         prog, vao = self._program(paraboloid)
         count = -1
-        if not paraboloid and self.gpu.shadow_solids.any:
-            vao, count = self._front_faces(first_tile, rel, prog)
+        if not paraboloid and (self.gpu.shadow_solids.any or idle.any()):
+            vao, count = self._occluders(first_tile, rel, prog, idle)
         prog["u_anchor_to_origin"].value = (0.0, 0.0, 0.0)
         if paraboloid:  # perspective tiles store window depth: no light position, no far
             prog["u_light"].value = tuple(rel.astype(np.float32))
@@ -293,18 +338,21 @@ class ShadowAtlas:
             self.renders += 1
         return slot
 
-    def _front_faces(
-        self, first_tile: int, light_rel: NDArray[np.float64], prog: Any
+    def _occluders(
+        self, first_tile: int, light_rel: NDArray[np.float64], prog: Any, idle: NDArray[np.bool_]
     ) -> tuple[Any, int]:
         """A vertex array over the shadow geometry without the back faces the light at
-        `light_rel` (anchor-relative) cannot see, and its vertex count."""
+        `light_rel` (anchor-relative) cannot see and the supporting faces `idle`, and its
+        vertex count."""
         if first_tile not in self._slot_draws:
             n = self.gpu.shadow_vbo.size // 12
             ibo = self.ctx.buffer(reserve=4 * n)
             fmt = [(self.gpu.shadow_vbo, "3f", "in_position")]
             self._slot_draws[first_tile] = (ibo, self.ctx.vertex_array(prog, fmt, ibo, 4))
         ibo, vao = self._slot_draws[first_tile]
-        tri = np.flatnonzero(~self.gpu.shadow_solids.hidden(light_rel))
+        keep = ~self.gpu.shadow_solids.hidden(light_rel)
+        keep[self.gpu.shadow_supporting.index[idle]] = False
+        tri = np.flatnonzero(keep)
         ibo.write((3 * tri[:, None] + np.arange(3)).astype(np.int32).tobytes())
         return vao, 3 * len(tri)
 

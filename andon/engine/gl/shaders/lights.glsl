@@ -1,15 +1,20 @@
 // The illuminance a light adds at a point (DESIGN.md §1), as andon/engine/reference.py:
 //   E = color · V · I(ω) · max(0, N·ω) / max(d², r²)
-// Seven vec4 per light slot i, positions relative to the frame origin:
+// LIGHT_ROWS vec4 per light slot i (engine.py LIGHT_ROWS), positions relative to the frame
+// origin:
 //   0 (position, radius)        1 (color, intensity cd | IES scale)
 //   2 (axis, kind)              3 (basis x, cos inner)      4 (basis y, cos outer)
 //   5 (IES layer | -1, transparency, first shadow tile | -1, shadow kind)
-//   6 (shadow far, spot tan(half fov), shadow near (perspective tiles), shadow tile texels)
+//   6 (depth_a, depth_b, texel_k, st_scale)        the shadow slot's receiver constants
+//   7 (cone slope | 0, half_res, lo, hi)            (shadows.py ShadowSlot.receiver_constants)
 // kind: 0 point, 1 spot, 2 emitter. shadow kind: 1 spot tile, 2 cube (6 tiles),
-// 3 dual paraboloid (2 tiles).
+// 3 dual paraboloid (2 tiles). Whatever depends on the light alone is worked out on the CPU:
+// on a software rasteriser each operation on uniforms costs as much as one on pixels.
+
+#define LIGHT_ROWS 8
 
 #if N_LIGHTS > 0
-uniform vec4 u_lights[N_LIGHTS * 7];
+uniform vec4 u_lights[N_LIGHTS * LIGHT_ROWS];
 
 // Each slot's light kind, shadow kind (0 none) and IES use (0 none, 1, 2 axially symmetric:
 // no azimuth to compute, 3 axially symmetric with few polar angles: the file's own
@@ -25,9 +30,9 @@ const int SLOT_IES_USE[N_LIGHTS] = int[N_LIGHTS](SLOT_IES);
 #define SHADOW_OF(i) SLOT_SHADOW[i]
 #define IES_OF(i) SLOT_IES_USE[i]
 #else
-#define KIND_OF(i) int(u_lights[(i) * 7 + 2].w)
-#define SHADOW_OF(i) (u_lights[(i) * 7 + 5].z >= 0.0 ? int(u_lights[(i) * 7 + 5].w) : 0)
-#define IES_OF(i) (u_lights[(i) * 7 + 5].x >= 0.0 ? 1 : 0)
+#define KIND_OF(i) int(u_lights[(i) * LIGHT_ROWS + 2].w)
+#define SHADOW_OF(i) (u_lights[(i) * LIGHT_ROWS + 5].z >= 0.0 ? int(u_lights[(i) * LIGHT_ROWS + 5].w) : 0)
+#define IES_OF(i) (u_lights[(i) * LIGHT_ROWS + 5].x >= 0.0 ? 1 : 0)
 #endif
 #if defined HAS_IES
 uniform sampler2DArray u_ies;     // (n_theta, n_psi) per layer, θ ∈ [0, π], ψ ∈ [0, 2π)
@@ -35,81 +40,69 @@ uniform vec2 u_ies_size;
 #endif
 #if defined HAS_SHADOWS
 uniform sampler2DShadow u_shadow; // the atlas of square tiles
-uniform vec4 u_atlas;             // (columns, tile size, atlas width, atlas height)
+uniform vec4 u_atlas;             // (columns, 1 / columns, 1 / rows, 0)
 
-// The window depth a perspective tile (near n, far f, shadows.py) stores for a point at
-// distance `axial` along the tile's forward axis; 0 (lit) at or before the near plane.
-float window_depth(float axial, float n, float f) {
-    return f * (1.0 - n / max(axial, n)) / (f - n);
-}
-
-// a light's tiles may use only `res` × `res` texels of their cells (while it moves)
-vec2 tile_uv(float tile, vec2 st, float res) {
-    float cols = u_atlas.x;
-    vec2 cell = vec2(mod(tile, cols), floor(tile / cols));
-    // keep the 2×2 filter footprint inside the tile
-    vec2 texel = clamp((st * 0.5 + 0.5) * res, vec2(0.5), vec2(res - 0.5));
-    return (cell * u_atlas.y + texel) / u_atlas.zw;
-}
-
-// `dist`: |p − lp|, which the caller has
+// Visibility of light slot i from a receiver at p with unit normal n (`dist`: |p − lp|,
+// which the caller has). The receiver is moved 1.5 shadow texels along its normal and
+// compared half a texel nearer the light (texels at its distance), with hardware 2×2
+// filtering. Only ratios of the unnormalised direction are taken: one reciprocal a pixel.
 float visibility(int i, vec3 p, vec3 n, vec3 lp, float dist) {
-    vec4 s = u_lights[i * 7 + 5];
-    vec4 z = u_lights[i * 7 + 6];
-    // the size of one shadow texel at this distance sets the normal offset and bias
-    float texel = dist * (SHADOW_OF(i) == 1 ? 2.0 * z.y : (SHADOW_OF(i) == 2 ? 2.0 : 4.0)) / z.w;
-    vec3 q = p + n * (1.5 * texel);
-    vec3 d = q - lp;
-    float len = length(d);
-    vec3 dir = d / max(len, 1e-30);
-    float near_len = len - 0.5 * texel;  // compared half a texel nearer the light
-    float ref = near_len / z.x;          // paraboloid tiles: distance / far
-    float tile = s.z;
+    vec4 c = u_lights[i * LIGHT_ROWS + 6];
+    vec4 f = u_lights[i * LIGHT_ROWS + 7];
+    vec3 d = p + n * (1.5 * c.z * dist) - lp;
+    float tile = u_lights[i * LIGHT_ROWS + 5].z;
     int kind = SHADOW_OF(i);
     vec2 st;
+    float ref;
     if (kind == 1) {
-        vec3 ax = u_lights[i * 7 + 2].xyz;
-        float fz = max(dot(dir, ax), 1e-6);
-        st = vec2(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz)) / (fz * z.y);
+        float axial = max(dot(d, u_lights[i * LIGHT_ROWS + 2].xyz), 1e-6 * dist);
+        float r = 1.0 / axial;
+        st = vec2(dot(d, u_lights[i * LIGHT_ROWS + 3].xyz),
+                  dot(d, u_lights[i * LIGHT_ROWS + 4].xyz)) * (r * c.w);
         if (any(greaterThan(abs(st), vec2(1.0)))) return 0.0;  // outside the spot's map
-        ref = window_depth(fz * near_len, z.z, z.x);
+        ref = c.x - c.y * r;
     } else if (kind == 2) {
-        // the face of the major axis, (right, up) / forward of that face (CUBE_FACES in
-        // shadows.py), written out: on a software rasteriser an indexed constant costs more
-        vec3 a = abs(dir);
-        float face;
-        if (a.x >= a.y && a.x >= a.z) {
-            face = dir.x >= 0.0 ? 0.0 : 1.0;
-            st = vec2(dir.x >= 0.0 ? dir.y : -dir.y, dir.z) / a.x;
-        } else if (a.y >= a.z) {
-            face = dir.y >= 0.0 ? 2.0 : 3.0;
-            st = vec2(dir.y >= 0.0 ? -dir.x : dir.x, dir.z) / a.y;
-        } else {
-            face = dir.z >= 0.0 ? 4.0 : 5.0;
-            st = vec2(dir.x, dir.z >= 0.0 ? dir.y : -dir.y) / a.z;
-        }
-        tile += face;
-        ref = window_depth(max(a.x, max(a.y, a.z)) * near_len, z.z, z.x);
+        // the face of the major axis and its (right, up) (CUBE_FACES in shadows.py),
+        // written as selects: a software rasteriser runs every branch anyway
+        vec3 a = abs(d);
+        bool xm = a.x >= a.y && a.x >= a.z;
+        bool ym = a.y >= a.z;
+        float axial = xm ? a.x : (ym ? a.y : a.z);
+        vec2 num = xm ? vec2(d.x >= 0.0 ? d.y : -d.y, d.z)
+                      : (ym ? vec2(d.y >= 0.0 ? -d.x : d.x, d.z)
+                            : vec2(d.x, d.z >= 0.0 ? d.y : -d.y));
+        tile += xm ? (d.x >= 0.0 ? 0.0 : 1.0)
+                   : (ym ? (d.y >= 0.0 ? 2.0 : 3.0) : (d.z >= 0.0 ? 4.0 : 5.0));
+        float r = 1.0 / axial;
+        st = num * r;
+        ref = c.x - c.y * r;
     } else {
-        vec3 ax = u_lights[i * 7 + 2].xyz;
-        vec3 bx = u_lights[i * 7 + 3].xyz;
-        vec3 by = u_lights[i * 7 + 4].xyz;
+        vec3 ax = u_lights[i * LIGHT_ROWS + 2].xyz;
+        vec3 bx = u_lights[i * LIGHT_ROWS + 3].xyz;
+        vec3 by = u_lights[i * LIGHT_ROWS + 4].xyz;
+        float len = length(d);
+        vec3 dir = d / max(len, 1e-30);
+        ref = (len - 0.5 * c.z * dist) * c.x;
         float fz = dot(dir, ax);
         if (fz < 0.0) { tile += 1.0; fz = -fz; by = -by; }
         st = vec2(dot(dir, bx), dot(dir, by)) / (1.0 + fz);
     }
-    return texture(u_shadow, vec3(tile_uv(tile, st, z.w), clamp(ref, 0.0, 1.0)));
+    // the tile's cell, and the 2×2 filter footprint kept inside the tile's texels
+    float row = floor((tile + 0.5) * u_atlas.y);
+    vec2 cell = vec2(tile - u_atlas.x * row, row);
+    vec2 uv = (cell + clamp(st * f.y + f.y, vec2(f.z), vec2(f.w))) * u_atlas.yz;
+    return texture(u_shadow, vec3(uv, clamp(ref, 0.0, 1.0)));
 }
 #endif
 
 float light_intensity(int i, vec3 dir) {
-    vec4 c = u_lights[i * 7 + 1];
-    vec4 a = u_lights[i * 7 + 2];
+    vec4 c = u_lights[i * LIGHT_ROWS + 1];
+    vec4 a = u_lights[i * LIGHT_ROWS + 2];
     float intensity = c.w;
 #if defined HAS_IES
-    float layer = u_lights[i * 7 + 5].x;
+    float layer = u_lights[i * LIGHT_ROWS + 5].x;
     if (IES_OF(i) > 0) {
-        vec3 local = vec3(dot(dir, u_lights[i * 7 + 3].xyz), dot(dir, u_lights[i * 7 + 4].xyz),
+        vec3 local = vec3(dot(dir, u_lights[i * LIGHT_ROWS + 3].xyz), dot(dir, u_lights[i * LIGHT_ROWS + 4].xyz),
                           dot(dir, a.xyz));
         float theta = acos(clamp(local.z, -1.0, 1.0));
 #if defined IES_CURVE
@@ -127,14 +120,11 @@ float light_intensity(int i, vec3 dir) {
     }
 #endif
     if (KIND_OF(i) == 1) {  // spot cone: smoothstep in cos α between the outer and inner cones
-        float cos_in = u_lights[i * 7 + 3].w, cos_out = u_lights[i * 7 + 4].w;
+        float cos_out = u_lights[i * LIGHT_ROWS + 4].w;
+        float slope = u_lights[i * LIGHT_ROWS + 7].x;  // 1 / (cos inner − cos outer), 0: hard
         float ca = dot(dir, a.xyz);
-        if (cos_in - cos_out > 1e-12) {
-            float x = clamp((ca - cos_out) / (cos_in - cos_out), 0.0, 1.0);
-            intensity *= x * x * (3.0 - 2.0 * x);
-        } else {
-            intensity *= ca >= cos_out ? 1.0 : 0.0;
-        }
+        float x = clamp((ca - cos_out) * slope, 0.0, 1.0);
+        intensity *= slope > 0.0 ? x * x * (3.0 - 2.0 * x) : (ca >= cos_out ? 1.0 : 0.0);
     }
     return intensity;
 }
@@ -142,7 +132,7 @@ float light_intensity(int i, vec3 dir) {
 // What light slot i adds at p (relative to the frame origin) with unit normal n; `own` is
 // the light slot whose shell this pixel is (-1 otherwise): lit from inside, unshadowed.
 vec3 light_term(int i, vec3 p, vec3 n, int own) {
-    vec4 pr = u_lights[i * 7];
+    vec4 pr = u_lights[i * LIGHT_ROWS];
     vec3 v = pr.xyz - p;
     float d2 = dot(v, v);
     float d = sqrt(d2);
@@ -153,14 +143,14 @@ vec3 light_term(int i, vec3 p, vec3 n, int own) {
     if (cosi <= 0.0) return vec3(0.0);
     float e = light_intensity(i, -w) * cosi / max(d2, pr.w * pr.w);
     if (e <= 0.0) return vec3(0.0);
-    vec4 s = u_lights[i * 7 + 5];
+    vec4 s = u_lights[i * LIGHT_ROWS + 5];
     if (!inside) {
         if (KIND_OF(i) == 2) e *= s.y;
 #if defined HAS_SHADOWS
         if (SHADOW_OF(i) > 0 && d > pr.w) e *= visibility(i, p, n, pr.xyz, d);
 #endif
     }
-    return e * u_lights[i * 7 + 1].rgb;
+    return e * u_lights[i * LIGHT_ROWS + 1].rgb;
 }
 
 // Σ over the first `count` slots: all of them, or (real surfaces) only the first N_LIVE,

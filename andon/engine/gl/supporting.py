@@ -1,0 +1,70 @@
+"""Faces in the scene's supporting planes, which shadow nothing from a light inside them.
+
+A triangle whose plane has the whole scene on one side of it — a room's walls, floor and
+ceiling seen from inside — cannot come between a light on that side and any point of the
+scene: the segment from the light to a point on that side (or on the plane) stays on that
+side. So its shadow tiles leave it out, and what the receivers behind it compare with is the
+cleared far depth (lit), as it would be with it drawn. Those faces are most of a room's
+area, and a software rasteriser pays for every covered texel of a tile (the demo's moving
+cube faces: ≈ 1.8 ms a frame). Receivers off the scene's geometry are the emitters' shells,
+which move: a face is left out only while every shell lies on its inner side too.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial import ConvexHull, QhullError
+
+# how far (relative to the scene's size) a vertex may lie past a plane that still counts as
+# supporting, and how far inside a light must be: float32 geometry and the shadow maps'
+# bias (half a texel and more) resolve nothing finer
+SUPPORT_TOLERANCE = 1e-5
+
+
+class SupportingFaces:
+    """The triangles (m, 3, 3) (anchor-relative metres) that lie in a supporting plane of
+    the scene: `index` into them, with each plane's inner unit normal and offset."""
+
+    def __init__(self, corners: NDArray[np.float32]) -> None:
+        tri = np.asarray(corners, dtype=np.float64).reshape(-1, 3, 3)
+        points = tri.reshape(-1, 3)
+        size = float(np.linalg.norm(np.ptp(points, axis=0))) if len(points) else 0.0
+        self.tolerance = SUPPORT_TOLERANCE * size
+        self.index = np.zeros(0, dtype=np.int64)
+        self.normal = np.zeros((0, 3))
+        self.offset = np.zeros(0)
+        self.n_triangles = len(tri)
+        try:
+            extreme = points[ConvexHull(points).vertices]
+        except (QhullError, ValueError):
+            return  # a flat (or empty) scene: no triangle can come between a light and it
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        length = np.linalg.norm(cross, axis=1)
+        keep = length > 0.0
+        unit = np.zeros_like(cross)
+        unit[keep] = cross[keep] / length[keep, None]
+        side = (extreme @ unit.T) - np.einsum("ij,ij->i", unit, tri[:, 0])  # (h, m)
+        tol = self.tolerance
+        front = keep & (side.min(axis=0) >= -tol)  # the scene before the face's normal
+        back = keep & ~front & (side.max(axis=0) <= tol)  # ... or behind it
+        self.index = np.flatnonzero(front | back)
+        sign = np.where(front, 1.0, -1.0)[self.index, None]
+        self.normal = sign * unit[self.index]
+        self.offset = np.einsum("ij,ij->i", self.normal, tri[self.index, 0])
+
+    @property
+    def any(self) -> bool:
+        return len(self.index) > 0
+
+    def idle(
+        self, light: NDArray[np.float64], shells: list[tuple[NDArray[np.float64], float]]
+    ) -> NDArray[np.bool_]:
+        """(len(index),) which of the faces shadow nothing from a light at `light`: it lies
+        inside their plane, and so does every shell sphere (centre, radius), all
+        anchor-relative metres."""
+        tol = self.tolerance
+        ok = self.normal @ light - self.offset > tol
+        for centre, radius in shells:
+            ok &= self.normal @ centre - self.offset >= radius - tol
+        return np.asarray(ok)
