@@ -370,7 +370,9 @@ class GlEngine:
             row[0] = (*rel, light.radius)
             row[1] = (*light.color, scale)
             row[2] = (*basis[:, 2], KIND_CODE[light.kind])
-            row[3] = (*basis[:, 0], cos_in)
+            # 1 / r² (infinite for r = 0: the light term then divides by d² alone)
+            inv_r2 = 1.0 / light.radius**2 if light.radius > 0 else math.inf
+            row[3] = (*basis[:, 0], inv_r2)
             row[4] = (*basis[:, 1], cos_out)
             t = light.transparency if isinstance(light, Emitter) else 1.0
             row[5] = (

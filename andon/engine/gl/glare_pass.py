@@ -41,6 +41,11 @@ class GlarePass:
         self._programs: dict[tuple[str, int], Any] = {}
         self._vao: dict[tuple[str, int], Any] = {}
         self._targets: dict[tuple[int, int, int], tuple[Any, Any]] = {}
+        # the blur and the composite read texels at their centres (glare.glsl): NEAREST,
+        # also from textures that other passes read LINEAR
+        self._nearest = ctx.sampler(
+            filter=(ctx.NEAREST, ctx.NEAREST), repeat_x=False, repeat_y=False
+        )
 
     def _program(self, kind: str, taps: int = 1) -> tuple[Any, Any]:
         """The program of a pass: "down" (`taps` = levels), "blur" or "composite"."""
@@ -128,6 +133,7 @@ class GlarePass:
             weights = gaussian_weights(s, np.arange(taps, dtype=np.float64)).astype(np.float32)
             tex, fbo = self._target(cw, ch, axis)
             src.use(0)
+            self._nearest.use(0)
             prog["u_source"].value = 0
             prog["u_direction"].value = (1.0, 0.0) if axis == 0 else (0.0, 1.0)
             prog["u_weights"].write(weights.tobytes())
@@ -136,9 +142,12 @@ class GlarePass:
             fbo.viewport = (0, 0, cw, ch)
             draw(vao, fbo, scale)
             src = tex
+        self._nearest.clear(0)
         prog, vao = self._program("composite")
         relit.use(0)
         src.use(1)
+        if not k:  # read at its texels' centres; a downsampled layer is upsampled LINEAR
+            self._nearest.use(1)
         prog["u_relit"].value = 0
         prog["u_blurred"].value = 1
         prog["u_strength"].value = strength
@@ -148,8 +157,10 @@ class GlarePass:
         out_fbo.use()
         out_fbo.viewport = (0, 0, w, h)
         draw(vao, out_fbo, 1, inner=True)
+        self._nearest.clear(1)
 
     def release(self) -> None:
+        self._nearest.release()
         for tex, fbo in self._targets.values():
             fbo.release()
             tex.release()

@@ -2,6 +2,9 @@
 // outside the eye's own half of the side-by-side image count as zero (light blurred past
 // the border is lost, as in the reference). COMPOSITE adds strength · blur to the relit
 // codes and writes the final 8-bit image.
+// Texels are read with texture() at their centres through NEAREST sampling (glare_pass.py
+// binds a NEAREST sampler where a texture is LINEAR for another pass): the texel texelFetch
+// would read, and cheaper on llvmpipe (pixel.glsl).
 
 #include "fullscreen.glsl"
 
@@ -23,11 +26,12 @@ out vec4 o_color;
 void main() {
 #if defined COMPOSITE
     ivec2 px = ivec2(gl_FragCoord.xy);
-    vec3 relit = texelFetch(u_relit, px, 0).rgb * RELIT_RANGE;
+    vec2 at = gl_FragCoord.xy / vec2(textureSize(u_relit, 0));
+    vec3 relit = texture(u_relit, at).rgb * RELIT_RANGE;
     vec2 size = vec2(textureSize(u_blurred, 0));
     vec3 glare;
     if (u_blur_scale.x >= 1.0) {
-        glare = texelFetch(u_blurred, px, 0).rgb;
+        glare = texture(u_blurred, gl_FragCoord.xy / size).rgb;
     } else {
         // bilinear upsampling within the eye's half of the layer
         float eye = float(px.x / u_eye_width);
@@ -44,11 +48,12 @@ void main() {
     int lo = u_direction.x > 0.5 ? eye0 : 0;
     int hi = u_direction.x > 0.5 ? eye0 + u_eye_width - 1 : size.y - 1;
     int axis = u_direction.x > 0.5 ? px.x : px.y;
-    ivec2 step = ivec2(u_direction);
-    vec3 sum = texelFetch(u_source, px, 0).rgb * u_weights[0];
+    vec2 centre = gl_FragCoord.xy / vec2(size);  // this texel's centre
+    vec2 step = u_direction / vec2(size);         // one texel along the axis
+    vec3 sum = texture(u_source, centre).rgb * u_weights[0];
     for (int k = 1; k < TAPS; ++k) {
-        if (axis + k <= hi) sum += texelFetch(u_source, px + k * step, 0).rgb * u_weights[k];
-        if (axis - k >= lo) sum += texelFetch(u_source, px - k * step, 0).rgb * u_weights[k];
+        if (axis + k <= hi) sum += texture(u_source, centre + float(k) * step).rgb * u_weights[k];
+        if (axis - k >= lo) sum += texture(u_source, centre - float(k) * step).rgb * u_weights[k];
     }
     o_color = vec4(sum, 1.0);
 #endif

@@ -3,7 +3,7 @@
 // LIGHT_ROWS vec4 per light slot i (engine.py LIGHT_ROWS), positions relative to the frame
 // origin:
 //   0 (position, radius)        1 (color, intensity cd | IES scale)
-//   2 (axis, kind)              3 (basis x, cos inner)      4 (basis y, cos outer)
+//   2 (axis, kind)              3 (basis x, 1 / radius²)    4 (basis y, cos outer)
 //   5 (IES layer | -1, transparency, first shadow tile | -1, shadow kind)
 //   6 (depth_a, depth_b, texel_k, st_scale)        the shadow slot's receiver constants
 //   7 (cone slope | 0, half_res, lo, hi)            (shadows.py ShadowSlot.receiver_constants)
@@ -42,14 +42,14 @@ uniform vec2 u_ies_size;
 uniform sampler2DShadow u_shadow; // the atlas of square tiles
 uniform vec4 u_atlas;             // (columns, 1 / columns, 1 / rows, 0)
 
-// Visibility of light slot i from a receiver at p with unit normal n (`dist`: |p − lp|,
-// which the caller has). The receiver is moved 1.5 shadow texels along its normal and
+// Visibility of light slot i from a receiver at v from the light (v = light − receiver) with
+// unit normal n (`dist`: |v|, which the caller has). The receiver is moved 1.5 shadow texels along its normal and
 // compared half a texel nearer the light (texels at its distance), with hardware 2×2
 // filtering. Only ratios of the unnormalised direction are taken: one reciprocal a pixel.
-float visibility(int i, vec3 p, vec3 n, vec3 lp, float dist) {
+float visibility(int i, vec3 v, vec3 n, float dist) {
     vec4 c = u_lights[i * LIGHT_ROWS + 6];
     vec4 f = u_lights[i * LIGHT_ROWS + 7];
-    vec3 d = p + n * (1.5 * c.z * dist) - lp;
+    vec3 d = n * (1.5 * c.z * dist) - v;  // from the light to the offset receiver
     float tile = u_lights[i * LIGHT_ROWS + 5].z;
     int kind = SHADOW_OF(i);
     vec2 st;
@@ -136,18 +136,20 @@ vec3 light_term(int i, vec3 p, vec3 n, int own) {
     vec3 v = pr.xyz - p;
     float d2 = dot(v, v);
     float d = sqrt(d2);
+    float inv = 1.0 / d;  // infinite at the light itself, where w falls back to the normal
     bool inside = i == own;
     vec3 nn = inside ? -n : n;
-    vec3 w = d > 0.0 ? v / d : nn;
+    vec3 w = d > 0.0 ? v * inv : nn;
     float cosi = dot(nn, w);
     if (cosi <= 0.0) return vec3(0.0);
-    float e = light_intensity(i, -w) * cosi / max(d2, pr.w * pr.w);
+    // / max(d², r²), as min(1 / d², 1 / r²): one division a pixel
+    float e = light_intensity(i, -w) * cosi * min(inv * inv, u_lights[i * LIGHT_ROWS + 3].w);
     if (e <= 0.0) return vec3(0.0);
     vec4 s = u_lights[i * LIGHT_ROWS + 5];
     if (!inside) {
         if (KIND_OF(i) == 2) e *= s.y;
 #if defined HAS_SHADOWS
-        if (SHADOW_OF(i) > 0 && d > pr.w) e *= visibility(i, p, n, pr.xyz, d);
+        if (SHADOW_OF(i) > 0 && d > pr.w) e *= visibility(i, v, n, d);
 #endif
     }
     return e * u_lights[i * LIGHT_ROWS + 1].rgb;
