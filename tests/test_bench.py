@@ -29,6 +29,9 @@ def test_bench_quick_writes_json_table_and_plot(tmp_path: Path) -> None:
     for r in rows:
         assert r["resolution"] == [96, 72]
         assert 0.0 < r["ms_median"] <= r["ms_p95"]
+        # two timing passes at different times of the run; the lower median is reported
+        assert len(r["passes"]) == 2
+        assert r["ms_median"] == min(p["ms_median"] for p in r["passes"])
         assert 0.0 <= r["within_1"] <= 1.0 and r["psnr_db"] > 20.0
     # the still default is served from the illuminance map, the moving one per pixel: the
     # map's texels show in the error, but both stay close to the reference

@@ -64,6 +64,12 @@ FULL_ROWS = (
     Row(
         "shadows without 2x2 filtering (nearest), moving", {"shadow_filter": "nearest"}, moving=True
     ),
+    # what meeting the moving target on two llvmpipe cores costs in error (docs/benchmarks.md)
+    Row(
+        "moving lights' shadows at 256 without 2x2 filtering, moving",
+        {"shadow_moving_resolution": 256, "shadow_filter": "nearest"},
+        moving=True,
+    ),
     Row("tables through LUT 1024 (not compiled in)", {"closed_tables": False}),
     Row("tables through LUT 256", {"lut_size": 256, "closed_tables": False}),
     Row("tables through LUT 4096", {"lut_size": 4096, "closed_tables": False}),
@@ -175,18 +181,28 @@ class Bench:
             (size, self.rows if i == 0 else self.large_rows)
             for i, size in enumerate(self.resolutions)
         ]
-        total = sum(len(r) + 2 for _, r in plan)
+        total = sum(2 * len(r) + 2 for _, r in plan)
         done = 0
         with GlContext() as gl:
             for size, rows in plan:
                 views = self._views(bundle, ref, size)
                 reference = [r.image for r in ref.relight(views, state)]
+                results = []
                 for row in rows:
                     settings = replace(GpuSettings(), **row.overrides)
                     with GlEngine(bundle, settings, context=gl) as engine:
-                        out["rows"].append(self._row(engine, row, views, state, reference, size))
+                        results.append(self._row(engine, row, views, state, reference, size))
                     done += 1
                     self.progress(done / total)
+                # a second timing pass in reverse order: load from the machine's neighbours
+                # only ever adds time, and a burst of it falls on other rows in each pass
+                for row, result in reversed(list(zip(rows, results, strict=True))):
+                    settings = replace(GpuSettings(), **row.overrides)
+                    with GlEngine(bundle, settings, context=gl) as engine:
+                        _add_pass(result, self._time(self._frame(engine, row, views, state)))
+                    done += 1
+                    self.progress(done / total)
+                out["rows"] += results
                 out["baselines"].append(self._baselines(gl, bundle, views, state, reference, size))
                 done += 2
                 self.progress(done / total)
@@ -209,7 +225,11 @@ class Bench:
         from andon.engine.numpy_relight import NumpyRelighter
 
         with GlEngine(bundle, context=gl) as engine:
-            null = self._time(lambda _k: engine.null_frame(views))
+            # two passes like the rows, the one with the lower median kept
+            null = min(
+                (self._time(lambda _k: engine.null_frame(views)) for _ in range(2)),
+                key=lambda t: float(np.median(t)),
+            )
             engine.relight(views, state)
             gbuffer = engine.gbuffer()
         numpy = NumpyRelighter(bundle)
@@ -249,15 +269,12 @@ class Bench:
             times.append((time.perf_counter() - t0) * 1e3)
         return times
 
-    def _row(
-        self,
-        engine: Any,
-        row: Row,
-        views: list[View],
-        state: LightingState,
-        reference: list[NDArray[np.uint8]],
-        size: tuple[int, int],
-    ) -> dict[str, Any]:
+    @staticmethod
+    def _frame(
+        engine: Any, row: Row, views: list[View], state: LightingState
+    ) -> Callable[[int], list[NDArray[np.uint8]]]:
+        """Frame k of `row`: the state it relights, still, moving or in its cycle."""
+
         def frame(k: int) -> list[NDArray[np.uint8]]:
             if row.cycle:
                 # moving, or standing where the last move left the lights
@@ -269,6 +286,19 @@ class Bench:
                 s = state.model_copy(update={"version": k})
             return list(engine.relight(views, s))
 
+        return frame
+
+    def _row(
+        self,
+        engine: Any,
+        row: Row,
+        views: list[View],
+        state: LightingState,
+        reference: list[NDArray[np.uint8]],
+        size: tuple[int, int],
+    ) -> dict[str, Any]:
+        """The row's first timing pass, its error against the reference and its stages."""
+        frame = self._frame(engine, row, views, state)
         times = self._time(frame)
         # the error of what this setting shows for the reference state: after warm-up for
         # still rows (the illuminance map is in use), the first frame of a move otherwise
@@ -288,18 +318,30 @@ class Bench:
             for name in ("upload", "shadows", "gbuffer", "lighting", "glare", "readback"):
                 stages.setdefault(name, []).append(getattr(st, f"{name}_ms"))
         engine.settings = replace(engine.settings, profile=False)
-        return {
+        result = {
             "config": row.config,
             "resolution": list(size),
             "lights_moving": row.moving,
             "cycle_frames": row.cycle,
-            "ms_median": float(np.median(times)),
-            "ms_p95": _percentile(times, 95),
-            "fps_median": 1e3 / float(np.median(times)),
             "psnr_db": float(min(err)),
             "within_1": float(min(within)),
             "stages_ms": {k: float(np.median(v)) for k, v in stages.items()},
+            "passes": [],
         }
+        _add_pass(result, times)
+        return result
+
+
+def _add_pass(result: dict[str, Any], times: list[float]) -> None:
+    """Record a timing pass of a row; its figures are those of the pass with the lower
+    median."""
+    result["passes"].append(
+        {"ms_median": float(np.median(times)), "ms_p95": _percentile(times, 95)}
+    )
+    best = min(result["passes"], key=lambda p: p["ms_median"])
+    result["ms_median"] = best["ms_median"]
+    result["ms_p95"] = best["ms_p95"]
+    result["fps_median"] = 1e3 / best["ms_median"]
 
 
 def table(result: dict[str, Any]) -> str:
