@@ -11,7 +11,7 @@ import pytest
 from andon.engine.agreement import compare
 from andon.engine.bundle import load_bundle
 from andon.engine.geometry import Intrinsics, look_at
-from andon.engine.gl import GlContext, GlEngine
+from andon.engine.gl import GlContext, GlEngine, supporting
 from andon.engine.gl.supporting import SupportingFaces
 from andon.engine.lighting import Emitter, LightingState, PointLight, SpotLight
 from andon.engine.reference import ReferenceRelighter, View
@@ -54,6 +54,20 @@ def test_a_rooms_walls_are_supporting_and_idle_only_for_lights_and_shells_inside
 def test_a_flat_scene_has_no_supporting_faces_to_leave_out() -> None:
     faces = SupportingFaces(_corners(plane(2.0), plane(1.0, centre=(3.0, 0.0))))
     assert not faces.any and faces.idle(np.array([0.0, 0.0, 1.0]), []).shape == (0,)
+
+
+def test_support_tests_in_chunks_find_the_same_faces_and_a_budget_bounds_them(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    corners = _corners(_room(), box(*BLOCK))
+    whole = SupportingFaces(corners)
+    monkeypatch.setattr(supporting, "SUPPORT_CHUNK", 8)  # the room's 8 hull vertices: 1 a time
+    parts = SupportingFaces(corners)
+    assert list(parts.index) == list(whole.index)
+    assert np.array_equal(parts.normal, whole.normal)
+    assert np.array_equal(parts.offset, whole.offset)
+    monkeypatch.setattr(supporting, "MAX_SUPPORT_TESTS", 8 * 24 - 1)  # 8 × 24 triangles
+    assert not SupportingFaces(corners).any
 
 
 @pytest.fixture(scope="module")

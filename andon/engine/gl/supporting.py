@@ -20,6 +20,12 @@ from scipy.spatial import ConvexHull, QhullError
 # supporting, and how far inside a light must be: float32 geometry and the shadow maps'
 # bias (half a texel and more) resolve nothing finer
 SUPPORT_TOLERANCE = 1e-5
+# each triangle's plane is tested against every vertex of the scene's convex hull: a room has
+# a few, but a scene whose hull has very many (a large convex object) would take seconds at
+# load, so beyond this many tests it gets no supporting faces (only an optimisation is lost)
+MAX_SUPPORT_TESTS = 200_000_000
+# hull vertices × triangles tested at a time (memory)
+SUPPORT_CHUNK = 1 << 22
 
 
 class SupportingFaces:
@@ -39,19 +45,28 @@ class SupportingFaces:
             extreme = points[ConvexHull(points).vertices]
         except (QhullError, ValueError):
             return  # a flat (or empty) scene: no triangle can come between a light and it
+        if len(extreme) * len(tri) > MAX_SUPPORT_TESTS:
+            return
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
         length = np.linalg.norm(cross, axis=1)
         keep = length > 0.0
         unit = np.zeros_like(cross)
         unit[keep] = cross[keep] / length[keep, None]
-        side = (extreme @ unit.T) - np.einsum("ij,ij->i", unit, tri[:, 0])  # (h, m)
+        offset = np.einsum("ij,ij->i", unit, tri[:, 0])
+        lo = np.empty(len(tri))
+        hi = np.empty(len(tri))
+        step = max(1, SUPPORT_CHUNK // len(extreme))
+        for a in range(0, len(tri), step):
+            side = extreme @ unit[a : a + step].T - offset[a : a + step]  # (h, chunk)
+            lo[a : a + step] = side.min(axis=0)
+            hi[a : a + step] = side.max(axis=0)
         tol = self.tolerance
-        front = keep & (side.min(axis=0) >= -tol)  # the scene before the face's normal
-        back = keep & ~front & (side.max(axis=0) <= tol)  # ... or behind it
+        front = keep & (lo >= -tol)  # the scene before the face's normal
+        back = keep & ~front & (hi <= tol)  # ... or behind it
         self.index = np.flatnonzero(front | back)
-        sign = np.where(front, 1.0, -1.0)[self.index, None]
-        self.normal = sign * unit[self.index]
-        self.offset = np.einsum("ij,ij->i", self.normal, tri[self.index, 0])
+        sign = np.where(front, 1.0, -1.0)[self.index]
+        self.normal = sign[:, None] * unit[self.index]
+        self.offset = sign * offset[self.index]
 
     @property
     def any(self) -> bool:
