@@ -42,10 +42,10 @@ uniform vec2 u_ies_size;
 uniform sampler2DShadow u_shadow; // the atlas of square tiles
 uniform vec4 u_atlas;             // (columns, 1 / columns, 1 / rows, 0)
 
-// Visibility of light slot i from a receiver at v from the light (v = light − receiver) with
-// unit normal n (`dist`: |v|, which the caller has). The receiver is moved 1.5 shadow texels along its normal and
-// compared half a texel nearer the light (texels at its distance), with hardware 2×2
-// filtering. Only ratios of the unnormalised direction are taken: one reciprocal a pixel.
+// Visibility of light slot i from a receiver with unit normal n at v = light − receiver
+// (`dist`: |v|, which the caller has). The receiver is moved 1.5 shadow texels along its
+// normal and compared half a texel nearer the light (texels at its distance), with hardware
+// 2×2 filtering. Only ratios of the unnormalised direction are taken: one reciprocal a pixel.
 float visibility(int i, vec3 v, vec3 n, float dist) {
     vec4 c = u_lights[i * LIGHT_ROWS + 6];
     vec4 f = u_lights[i * LIGHT_ROWS + 7];
@@ -102,8 +102,8 @@ float light_intensity(int i, vec3 dir) {
 #if defined HAS_IES
     float layer = u_lights[i * LIGHT_ROWS + 5].x;
     if (IES_OF(i) > 0) {
-        vec3 local = vec3(dot(dir, u_lights[i * LIGHT_ROWS + 3].xyz), dot(dir, u_lights[i * LIGHT_ROWS + 4].xyz),
-                          dot(dir, a.xyz));
+        vec3 local = vec3(dot(dir, u_lights[i * LIGHT_ROWS + 3].xyz),
+                          dot(dir, u_lights[i * LIGHT_ROWS + 4].xyz), dot(dir, a.xyz));
         float theta = acos(clamp(local.z, -1.0, 1.0));
 #if defined IES_CURVE
         if (IES_OF(i) == 3) {
