@@ -15,7 +15,10 @@ changed is rendered at `shadow_moving_resolution` (cheaper, softer edges while i
 once it is unchanged its tiles are rendered again at full resolution, one light a frame.
 At the lower resolution a cube map renders only the faces that can hold a point the views
 see (their frusta, `visible_faces`); a face a later view needs is rendered when it is needed.
-Full-resolution tiles are always whole: only those serve the illuminance map.
+Full-resolution tiles are always whole: only those serve the illuminance map. Perspective
+tiles leave out the triangles that cannot shadow anything from their light: back faces of
+closed parts it is outside of (solids.py) and faces in the scene's supporting planes it is
+inside of (supporting.py).
 """
 
 from __future__ import annotations
