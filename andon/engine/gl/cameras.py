@@ -13,6 +13,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from andon.engine.geometry import box_corners, gl_projection
+from andon.engine.gl.shaders import members
 from andon.engine.lighting import Emitter, PointLight, SpotLight
 from andon.engine.reference import View
 
@@ -155,7 +156,7 @@ def frame_cameras(
 def geometry_uniforms(prog: Any, cam: Camera) -> None:
     """The clip transform of anchor-relative vertices (and the anchor's offset, if used)."""
     prog["u_clip_from_anchor"].write(cam.clip_from_anchor.T.astype(np.float32).tobytes())
-    if "u_anchor_to_origin" in prog:
+    if "u_anchor_to_origin" in members(prog):
         prog["u_anchor_to_origin"].value = tuple(cam.anchor_rel.astype(np.float32))
 
 
@@ -176,7 +177,7 @@ def draw_shells(
         prog["u_eye"].value = tuple(cam.eye_rel.astype(np.float32))
         prog["u_forward"].value = tuple(cam.forward.astype(np.float32))
         prog["u_depth"].value = (cam.near, cam.far)
-        if "u_material" in prog:
+        if "u_material" in members(prog):
             prog["u_material"].value = float(material_index(light.shell_material))
             prog["u_slot"].value = float(slot)
         vao.render()

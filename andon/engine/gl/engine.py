@@ -50,7 +50,7 @@ from andon.engine.gl.scene_gpu import (
     SceneGpu,
     piecewise_linear_glsl,
 )
-from andon.engine.gl.shaders import build_program
+from andon.engine.gl.shaders import build_program, members
 from andon.engine.gl.shadows import ShadowAtlas
 from andon.engine.glare import sigma_pixels
 from andon.engine.lighting import Emitter, LightingState, SpotLight
@@ -462,7 +462,7 @@ class GlEngine:
             uniforms = self._light_uniforms([light], self.gpu.anchor, slots)
             prog["u_lights"].write(uniforms.tobytes())
             unit = 0
-            if light.ies is not None and "u_ies" in prog:  # not with its curve compiled in
+            if light.ies is not None and "u_ies" in members(prog):  # not with its curve compiled in
                 self.gpu.ies.use(unit)
                 prog["u_ies"].value = unit
                 prog["u_ies_size"].value = (
@@ -748,8 +748,9 @@ class GlEngine:
     @staticmethod
     def _apply(prog: Any, uniforms: dict[str, Any]) -> None:
         """Write the uniforms of `uniforms` that `prog` declares (bytes for arrays)."""
+        names = members(prog)
         for name, value in uniforms.items():
-            if name in prog:
+            if name in names:
                 u = prog[name]
                 if isinstance(value, bytes):
                     # a compiler keeps only the part of an array a program reads (a program

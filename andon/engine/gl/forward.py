@@ -29,7 +29,7 @@ from andon.engine.gl.cameras import (
 from andon.engine.gl.glare_pass import GlarePass
 from andon.engine.gl.reach import group_order
 from andon.engine.gl.scene_gpu import SceneGpu
-from andon.engine.gl.shaders import build_program
+from andon.engine.gl.shaders import build_program, members
 
 Draw = tuple[Any, Any, int]  # program, vertex array, index of its run of triangles
 
@@ -262,9 +262,9 @@ class ForwardPath:
                 else:
                     span = (0, 3)
                 fbo.viewport = (i * w, 0, w, h)
-                if "u_clip_from_anchor" in prog:  # not the background's
+                if "u_clip_from_anchor" in members(prog):  # not the background's
                     geometry_uniforms(prog, cam)
-                if "u_inv_exposure" in prog:  # CG objects do not read the capture
+                if "u_inv_exposure" in members(prog):  # CG objects do not read the capture
                     prog["u_inv_exposure"].value = 1.0 / cam.view.exposure
                 vao.render(first=span[0], vertices=span[1])
         if glare:

@@ -71,3 +71,11 @@ def build_program(ctx: Any, name: str, defines: dict[str, Any] | None = None) ->
     except Exception as exc:  # moderngl raises a plain Error with the driver log
         listing = ", ".join(f"{i} = {f}" for i, f in enumerate(files))
         raise GlError(f"{name} {defines or {}}: {exc}\n(files: {listing})") from None
+
+
+def members(prog: Any) -> frozenset[str]:
+    """The names of `prog`'s uniforms, blocks and attributes, found once per program: the
+    `in` test on a moderngl program walks all of them every time (thousands a frame)."""
+    if not isinstance(prog.extra, frozenset):
+        prog.extra = frozenset(prog)
+    return prog.extra
