@@ -64,7 +64,7 @@ FULL_ROWS = (
     Row(
         "shadows without 2x2 filtering (nearest), moving", {"shadow_filter": "nearest"}, moving=True
     ),
-    # what meeting the moving target on two llvmpipe cores costs in error (docs/benchmarks.md)
+    # the closest measured point to the moving target on two llvmpipe cores, and its error
     Row(
         "moving lights' shadows at 256 without 2x2 filtering, moving",
         {"shadow_moving_resolution": 256, "shadow_filter": "nearest"},

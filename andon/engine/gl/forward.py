@@ -80,7 +80,7 @@ class ForwardPath:
         self._order_ibo: Any = None
         self._reversed_ibo: Any = None
         self._arranged: bytes | None = b"unset"
-        self._culled: tuple[bytes | None, int] | None = None  # what _cull last wrote for
+        self._culled: tuple[bytes | None, bytes, int] | None = None  # what _cull last wrote for
         self._order = np.zeros(0, dtype=np.int64)
         self._runs: list[tuple[int, int, int, int]] = []
         # per view: (first triangle of its part, its length, each run's (start, count))
@@ -151,20 +151,23 @@ class ForwardPath:
 
     def _cull(self, cameras: Sequence[Camera]) -> None:
         """Each view's part of the order: without the back faces of closed parts it is
-        outside of (solids.py). Without closed parts every view's part is the whole order,
-        rewritten only when that changes."""
+        outside of (solids.py). The parts are rewritten only when the order or a view's set
+        of hidden faces changed (a moving eye seldom crosses a face's plane)."""
         solids = self.gpu.solids
-        written = (self._arranged, len(cameras))
-        if not solids.any and self._culled == written:
+        hidden = [
+            solids.hidden(np.asarray(cam.view.pose.position, dtype=np.float64) - self.gpu.anchor)
+            for cam in cameras
+        ]
+        written = (self._arranged, b"".join(np.packbits(x).tobytes() for x in hidden), len(cameras))
+        if self._culled == written:
             return
         starts = np.array([r[2] for r in self._runs], dtype=np.int64)
         ends = starts + np.array([r[3] for r in self._runs], dtype=np.int64)
         order_parts, reversed_parts = [], []
         self._view_runs = []
         base = 0
-        for cam in cameras:
-            eye = np.asarray(cam.view.pose.position, dtype=np.float64) - self.gpu.anchor
-            kept = ~solids.hidden(eye)[self._order]
+        for view_hidden in hidden:
+            kept = ~view_hidden[self._order]
             before = np.concatenate([[0], np.cumsum(kept)])
             runs = np.stack([before[starts], before[ends] - before[starts]], 1)
             part = self._order[kept]

@@ -149,8 +149,9 @@ class ShadowAtlas:
         self._content: list[tuple[Any, int, int] | None] = []
         self._programs: dict[bool, tuple[Any, Any]] = {}
         # a light's perspective tiles leave out the back faces of closed parts it is outside
-        # of (solids.py), over an index buffer per light slot: written when the light is
-        # drawn, which happens at most once a frame, so no pending draw still reads it
+        # of (solids.py) and the supporting faces it is inside of (supporting.py), over an
+        # index buffer per light slot: written when the light is drawn, which happens at
+        # most once a frame, so no pending draw still reads it
         self._slot_draws: dict[int, tuple[Any, Any]] = {}
         self.renders = 0  # tiles rendered since creation (tests and the bench read it)
 

@@ -40,7 +40,6 @@ class SupportingFaces:
         self.index = np.zeros(0, dtype=np.int64)
         self.normal = np.zeros((0, 3))
         self.offset = np.zeros(0)
-        self.n_triangles = len(tri)
         try:
             extreme = points[ConvexHull(points).vertices]
         except (QhullError, ValueError):
