@@ -98,6 +98,9 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
         build_program(gl.ctx, "relight.glsl", dict(defines, **slots)).release()
         for layer in (1, 2):
             build_program(gl.ctx, "forward.glsl", dict(defines, LAYER=layer, **slots)).release()
+            live = dict(defines, LAYER=layer, **slots)
+            build_program(gl.ctx, "forward.glsl", dict(live, LIVE_REDUCED=True)).release()
+            build_program(gl.ctx, "live.glsl", dict(live, LIVE_PASS=True)).release()
         if defines.get("HAS_TABLE"):
             build_program(
                 gl.ctx, "forward.glsl", dict(defines, LAYER=1, ONLY_TABLES=True)

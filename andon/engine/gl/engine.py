@@ -74,6 +74,7 @@ TEXTURE_UNITS = {
     "u_cached": 8,
     "u_baked": 9,
     "u_cached_cg": 10,
+    "u_live": 11,
 }
 
 
@@ -229,6 +230,8 @@ class GlEngine:
         self._last_target: dict[str, Any] | None = None
         self._last_frame: tuple[list[Camera], list[AnyLight], int, int] | None = None
         self._targets: dict[tuple[int, int, bool], dict[str, Any]] = {}
+        # reduced-resolution ΔE targets (GpuSettings.live_scale), per (views, eye w, h)
+        self._live_targets: dict[tuple[int, int, int], dict[str, Any]] = {}
         self._virtual_cg = self._virtual_cg_illuminance()
         # lights adding less than this anywhere are skipped (culling.py)
         self._cull_lux = negligible_below_lux(self.gpu.materials)
@@ -300,6 +303,21 @@ class GlEngine:
             t["final_fbo"] = ctx.framebuffer([t["final"]], t["depth"] if forward else None)
             self._targets[key] = t
         return self._targets[key]
+
+    def _live_target(self, n: int, w: int, h: int) -> dict[str, Any]:
+        """The reduced-resolution pass's float target and depth: `n` views of
+        ⌈w / live_scale⌉ × ⌈h / live_scale⌉ side by side, read back interpolated."""
+        key = (n, w, h)
+        if key not in self._live_targets:
+            s = self.settings.live_scale
+            size = (n * -(-w // s), -(-h // s))
+            tex = self.ctx.texture(size, 4, dtype="f4")
+            tex.filter = (self.ctx.NEAREST, self.ctx.NEAREST)
+            tex.repeat_x = tex.repeat_y = False
+            depth = self.ctx.depth_renderbuffer(size)
+            fbo = self.ctx.framebuffer([tex], depth)
+            self._live_targets[key] = {"fbo": fbo, "depth": depth, "texture": tex, "size": size}
+        return self._live_targets[key]
 
     def _relight_program(self, defines: dict[str, Any]) -> tuple[Any, Any]:
         """The deferred relighting program with `defines` (cached per variant)."""
@@ -591,6 +609,8 @@ class GlEngine:
             "HAS_IES": any(x.ies for x in lights),
             "HAS_SHADOWS": bool(shadow_slots),
             "GLARE": glare,
+            # the per-pixel lights' ΔE from a reduced-resolution pass (forward path)
+            "LIVE_REDUCED": bool(live) and self.settings.forward and self.settings.live_scale > 1,
             **_slot_defines(slot_lights, shadow_slots, self._ies_use),
         }
         stats.variant = defines
@@ -608,8 +628,17 @@ class GlEngine:
             uniforms = self._frame_uniforms(
                 t, state, slot_lights, lights, origin, shadow_slots, cached, folded is not None
             )
+            if defines["LIVE_REDUCED"]:
+                live_t = self._live_target(n, w, h)
+                live_t["texture"].use(TEXTURE_UNITS["u_live"])
+                uniforms["u_live"] = TEXTURE_UNITS["u_live"]
+                uniforms["u_live_frame"] = (1.0 / (n * w), 1.0 / h, 1.0 / w, 1.0 / n)
+                uniforms["u_live_inset"] = 0.5 / live_t["size"][0]
             for prog in programs.all():
                 self._apply(prog, uniforms)
+            if defines["LIVE_REDUCED"]:
+                lw, lh = live_t["size"][0] // n, live_t["size"][1]
+                self.forward.live_pass(programs, cameras, live_t["fbo"], lw, lh)
             sigma = sigma_pixels(state.glare.sigma, views[0].intrinsics)
             if glare:
                 # the shading pass writes the shells' codes into the cleared glare layer
@@ -786,6 +815,10 @@ class GlEngine:
             for g in tgt["g"]:
                 g.release()
         self._targets.clear()
+        for tgt in self._live_targets.values():
+            for name in ("fbo", "depth", "texture"):
+                tgt[name].release()
+        self._live_targets.clear()
         for prog, vao in [*self._relight.values(), *self._relight_named.values()]:
             vao.release()
             prog.release()

@@ -1,6 +1,10 @@
 """The forward path of the GL engine: a depth pre-pass, then each visible pixel shaded once
 where it is rasterised (no G-buffer), and glare worked only around the emitters.
 
+With `GpuSettings.live_scale` > 1 the per-pixel lights' ΔE is worked out first in a pass at
+a reduced resolution (its own depth pre-pass, live.glsl) and the shading pass interpolates it
+among the texels of each pixel's own plane (shade.glsl).
+
 Programs are specialised per triangle group (layer, table materials or not), so table
 lookups run only on table materials' pixels: llvmpipe runs both sides of every branch. The
 shading pass tests depth for equality with the pre-pass, whose program computes the same
@@ -49,10 +53,17 @@ class ForwardPrograms:
     reversed_groups: list[Draw]
     shell: tuple[Any, Any]
     background: tuple[Any, Any]
+    # LIVE_REDUCED frames: the reduced-resolution ΔE program of each layer (1, 2) drawn
+    live: dict[int, tuple[Any, Any]]
 
     def all(self) -> list[Any]:
-        """Every program of the frame's shading passes."""
-        return [d[0] for d in self.reversed_groups] + [self.shell[0], self.background[0]]
+        """Every program of the frame's passes."""
+        return [
+            *(d[0] for d in self.reversed_groups),
+            self.shell[0],
+            self.background[0],
+            *(p for p, _ in self.live.values()),
+        ]
 
 
 class ForwardPath:
@@ -91,7 +102,7 @@ class ForwardPath:
         if key not in self._cache:
             prog = build_program(self.ctx, name, defines)
             layout: list[tuple[Any, ...]]
-            if name == "forward.glsl":
+            if name in ("forward.glsl", "live.glsl"):
                 attrs = ("in_position", "in_normal", "in_uv", "in_ids")
                 layout = [(self.gpu.vbo, "3f 3f 2f 3f", *attrs)]
             elif name == "shell.glsl":
@@ -101,9 +112,13 @@ class ForwardPath:
             else:
                 layout = []
             # a variant may not read every attribute (CG objects have no lightmap uv); the
-            # shading groups draw over the reversed order, the pre-pass over the order
-            ibo = {"forward.glsl": self._reversed_ibo, "depth.glsl": self._order_ibo}.get(name)
-            if name in ("forward.glsl", "depth.glsl") and ibo is None:
+            # shading groups draw over the reversed order, the pre-passes over the order
+            ibo = {
+                "forward.glsl": self._reversed_ibo,
+                "live.glsl": self._reversed_ibo,
+                "depth.glsl": self._order_ibo,
+            }.get(name)
+            if name in ("forward.glsl", "live.glsl", "depth.glsl") and ibo is None:
                 raise RuntimeError("ForwardPath.hold(views) must come first")
             vao = self.ctx.vertex_array(prog, layout, ibo, 4, skip_errors=True)
             self._cache[key] = (prog, vao)
@@ -113,17 +128,31 @@ class ForwardPath:
         self, defines: dict[str, Any], masks: NDArray[np.int64] | None = None
     ) -> ForwardPrograms:
         """The programs for a frame with the relight `defines` (engine.py); `masks`: the
-        light mask of each surface triangle (reach.py), None for every light everywhere."""
+        light mask of each surface triangle (reach.py), None for every light everywhere.
+        LIVE_REDUCED in `defines`: the surfaces read the per-pixel lights' ΔE from the
+        reduced-resolution pass (`live_pass`), whose programs come with them."""
         base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
         # a glare frame writes the unclipped codes beside the 8-bit ones (relit.glsl), its
         # shells the glare layer too
         glare = bool(defines.get("GLARE"))
         self._arrange(masks)
+        per_pixel = dict(base, LIVE_REDUCED=False)  # shells are lit from inside, per pixel
+        live: dict[int, tuple[Any, Any]] = {}
+        if base.get("LIVE_REDUCED"):
+            for layer in sorted({self._layer(run) for run in range(len(self._runs))}):
+                live[layer] = self._program(
+                    "live.glsl", dict(per_pixel, LAYER=layer, LIVE_PASS=True)
+                )
         return ForwardPrograms(
             self._groups(dict(base, RELIT_OUT=glare)),
-            self._program("shell.glsl", dict(base, FORWARD=True, RELIT_OUT=glare)),
+            self._program("shell.glsl", dict(per_pixel, FORWARD=True, RELIT_OUT=glare)),
             self._background(base, glare),
+            live,
         )
+
+    def _layer(self, run: int) -> int:
+        """The layer (1 surface, 2 CG) of the triangles of run `run`."""
+        return int(list(self.gpu.draws)[self._runs[run][0]][0])
 
     def hold(self, views: int) -> None:
         """Make the order buffers hold `views` views (programs are rebuilt when they grow)."""
@@ -209,14 +238,17 @@ class ForwardPath:
             },
         )
 
-    def depth_prepass(self, cameras: Sequence[Camera], fbo: Any, w: int, h: int) -> None:
-        """Depth of the nearest surface or CG object per pixel of the depth-only `fbo`
-        (shells write their own depth in the first shading pass: they are small)."""
+    def depth_prepass(
+        self, cameras: Sequence[Camera], fbo: Any, w: int, h: int, alpha: float = 0.0
+    ) -> None:
+        """Depth of the nearest surface or CG object per pixel of `fbo`, views of `w`×`h`
+        side by side (shells write their own depth in the first shading pass: they are
+        small); colour targets of `fbo` are cleared to (0, 0, 0, `alpha`)."""
         ctx = self.ctx
         fbo.depth_mask = True
         fbo.use()
         fbo.viewport = (0, 0, len(cameras) * w, h)
-        fbo.clear(depth=1.0)
+        fbo.clear(0.0, 0.0, 0.0, alpha, depth=1.0)
         ctx.enable(ctx.DEPTH_TEST)
         ctx.depth_func = "<"
         ctx.disable(ctx.CULL_FACE)
@@ -227,6 +259,27 @@ class ForwardPath:
             geometry_uniforms(prog, cam)
             first, length, _ = self._view_runs[i]
             vao.render(first=3 * first, vertices=3 * length)
+
+    def live_pass(
+        self, programs: ForwardPrograms, cameras: Sequence[Camera], fbo: Any, w: int, h: int
+    ) -> None:
+        """ΔE of the per-pixel lights into `fbo` (a float target and its own depth), views
+        of `w`×`h` side by side (the reduced size): its own depth pre-pass, then each
+        visible pixel once (live.glsl)."""
+        self.depth_prepass(cameras, fbo, w, h, alpha=1e30)  # a plane key nothing matches
+        ctx = self.ctx
+        ctx.depth_func = "=="
+        fbo.depth_mask = False
+        for run in reversed(range(len(self._runs))):
+            prog, vao = programs.live[self._layer(run)]
+            for i, cam in enumerate(cameras):
+                first, length, runs = self._view_runs[i]
+                start, count = (int(x) for x in runs[run])
+                if count == 0:
+                    continue
+                fbo.viewport = (i * w, 0, w, h)
+                geometry_uniforms(prog, cam)
+                vao.render(first=3 * (first + length - start - count), vertices=3 * count)
 
     def shade(
         self,
@@ -245,15 +298,33 @@ class ForwardPath:
         software rasteriser finishes its scene whenever the framebuffer changes)."""
         ctx = self.ctx
         for prog in programs.all():
-            prog["u_output_scale"].value = 1.0 / 255.0
+            if "u_output_scale" in members(prog):  # not the reduced-resolution pass's
+                prog["u_output_scale"].value = 1.0 / 255.0
         ctx.enable(ctx.DEPTH_TEST)
         ctx.depth_func = "=="
         fbo.depth_mask = False
         fbo.use()
         if glare:
             fbo.color_mask = _FINAL_AND_RELIT
+        self._draw_groups(
+            [*programs.reversed_groups, (*programs.background, -1)], cameras, fbo, w, h
+        )
+        if glare:
+            fbo.color_mask = _ALL
+        # shells are not in the pre-pass: they write their depth over what they hide
+        ctx.depth_func = "<"
+        fbo.depth_mask = True
+        for i, cam in enumerate(cameras):
+            fbo.viewport = (i * w, 0, w, h)
+            draw_shells(*programs.shell, cam, slot_lights, self.material_index)
+
+    def _draw_groups(
+        self, draws: Sequence[Draw], cameras: Sequence[Camera], fbo: Any, w: int, h: int
+    ) -> None:
+        """Each draw (its run of triangles; -1: a full-screen triangle) in every view of
+        `fbo` (`w`×`h` each, side by side)."""
         # each program draws every view before the next is bound: half the program changes
-        for prog, vao, run in [*programs.reversed_groups, (*programs.background, -1)]:
+        for prog, vao, run in draws:
             for i, cam in enumerate(cameras):
                 if run >= 0:
                     # run `run` of view i's part, in that part's reversed order
@@ -270,14 +341,6 @@ class ForwardPath:
                 if "u_inv_exposure" in members(prog):  # CG objects do not read the capture
                     prog["u_inv_exposure"].value = 1.0 / cam.view.exposure
                 vao.render(first=span[0], vertices=span[1])
-        if glare:
-            fbo.color_mask = _ALL
-        # shells are not in the pre-pass: they write their depth over what they hide
-        ctx.depth_func = "<"
-        fbo.depth_mask = True
-        for i, cam in enumerate(cameras):
-            fbo.viewport = (i * w, 0, w, h)
-            draw_shells(*programs.shell, cam, slot_lights, self.material_index)
 
     def glare_rects(
         self, footprints: Sequence[Rect | None], sigma_px: tuple[float, float], w: int, h: int

@@ -49,6 +49,10 @@ class GpuSettings:
     cg_map: bool = True  # ... on CG objects too, from a chart per triangle (illum_map.py)
     cg_map_texel: float = 0.004  # m per texel of the CG objects' charts
     forward: bool = True  # shade while rasterising (depth pre-pass) instead of a G-buffer pass
+    # forward path: the per-pixel (moving) lights' ΔE worked out at 1/live_scale of the
+    # frame's resolution in each direction, interpolated per pixel (1: at every pixel, exact;
+    # 2: a quarter of the pixels, blurred across edges, docs/benchmarks.md)
+    live_scale: int = 1
     # m: grid pitch on which large surface triangles are split, so that the forward passes
     # evaluate each per-pixel light only on the triangles it can reach (reach.py). 0 (every
     # light on every triangle) by default: on the demo the extra draws and the cut edges'
@@ -65,6 +69,8 @@ class GpuSettings:
                 raise ValueError(
                     f"GpuSettings.{name}: expected one of {allowed}, got {getattr(self, name)!r}"
                 )
+        if not (isinstance(self.live_scale, int) and 1 <= self.live_scale <= 4):
+            raise ValueError(f"GpuSettings.live_scale: expected 1 to 4, got {self.live_scale!r}")
 
 
 def _unindexed(geom: Geometry, layer: float, anchor: NDArray[np.float64]) -> NDArray[np.float32]:

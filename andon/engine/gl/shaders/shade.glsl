@@ -32,6 +32,23 @@ uniform vec3 u_virtual_e_shell[N_LIGHTS];
 uniform sampler2DArray u_baked;        // lux per texel, one layer per baked light
 uniform vec3 u_baked_gain[N_BAKED];    // scale · colour
 #endif
+#if defined LIVE_REDUCED
+uniform sampler2D u_live;              // ΔE of the per-pixel lights at reduced resolution, lux
+// (1 / frame width, 1 / height, 1 / eye width, 1 / views): the views lie side by side in
+// both targets in the same proportions, so a pixel's place in the reduced one is its own
+// scaled; then kept half a texel inside its own view's part (u_live_inset)
+uniform vec4 u_live_frame;
+uniform float u_live_inset;
+#endif
+#if defined LIVE_REDUCED || defined LIVE_PASS
+// A key of the plane a flat triangle lies in: its offset seen from a far point, so planes
+// through one line (a room's corner) differ too. The reduced pass stores it beside ΔE (and
+// 1e30 where no surface is); a pixel interpolates only the texels of its own plane, so ΔE
+// is not blurred across silhouettes and creases. Metres; positions relative to the frame
+// origin lie within the scene, so 1 mm is far above the float32 rounding of the key.
+#define LIVE_KEY_TOLERANCE 1e-3
+float plane_key(vec3 p, vec3 n) { return dot(n, p + vec3(101.3, 211.7, 307.1)); }
+#endif
 #if N_CACHED > 0
 uniform sampler2D u_cached;            // ΔE of the still lights per lightmap texel, lux
 #endif
@@ -64,7 +81,33 @@ vec3 shade(Curves m, int layer, vec3 captured, float inv_exposure, vec3 p, vec3 
     // Light loops get counts fixed at build time where the layer is (forward passes): a
     // software rasteriser runs a loop body once even when no pixel needs it, so a loop of
     // zero lights (real surfaces when every light is in the illuminance map) must not exist.
-#if N_LIGHTS > 0 && defined LAYER
+#if defined LIVE_REDUCED
+    // interpolated from the reduced-resolution pass (live.glsl), bilinearly among the four
+    // texels around that lie in this pixel's plane
+    float eye = floor(gl_FragCoord.x * u_live_frame.z);
+    vec2 st = gl_FragCoord.xy * u_live_frame.xy;
+    st.x = clamp(st.x, eye * u_live_frame.w + u_live_inset,
+                 (eye + 1.0) * u_live_frame.w - u_live_inset);
+    vec2 size = vec2(textureSize(u_live, 0));
+    vec2 xy = st * size - 0.5;
+    vec2 b = floor(xy);
+    vec2 f = xy - b;
+    // the four texels around, read at their centres (NEAREST: cheaper than texelFetch)
+    vec2 c0 = (max(b, vec2(0.0)) + 0.5) / size;
+    vec2 c1 = (min(b + 1.0, size - 1.0) + 0.5) / size;
+    vec4 t00 = texture(u_live, c0);
+    vec4 t10 = texture(u_live, vec2(c1.x, c0.y));
+    vec4 t01 = texture(u_live, vec2(c0.x, c1.y));
+    vec4 t11 = texture(u_live, c1);
+    float key = plane_key(p, n);
+    vec4 w = vec4((1.0 - f.x) * (1.0 - f.y), f.x * (1.0 - f.y), (1.0 - f.x) * f.y, f.x * f.y);
+    // only the texels of the pixel's own plane; none (a feature thinner than a reduced
+    // texel): all four, as plain bilinear interpolation would
+    vec4 own = w * step(abs(vec4(t00.a, t10.a, t01.a, t11.a) - key), vec4(LIVE_KEY_TOLERANCE));
+    float sum = own.x + own.y + own.z + own.w;
+    w = sum > 0.0 ? own / sum : w;
+    delta += w.x * t00.rgb + w.y * t10.rgb + w.z * t01.rgb + w.w * t11.rgb;
+#elif N_LIGHTS > 0 && defined LAYER
     delta += lights_fixed(p, n, LAYER == 3 ? obj : -1);
 #elif N_LIGHTS > 0
     delta += lights_illuminance(p, n, layer == 3 ? obj : -1,
