@@ -655,6 +655,24 @@ def test_forward_and_deferred_paths_agree_on_every_pixel(gl: GlContext, tmp_path
                 assert agree.interior_max <= 1, agree
 
 
+def test_forward_frames_make_no_gbuffer_until_asked(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """The forward path's frames draw into no G-buffer, so none exists until `gbuffer()`
+    renders it; then it holds the frame's positions (the plane at z = 0, 3 m below)."""
+    bundle = load_bundle(make_bundle({"floor.ply": plane(6.0)}))
+    view = View(np.full((72, 96, 3), 90, np.uint8), INTR, DOWN)
+    state = LightingState(lights=(PointLight(id="p", position=(0, 0, 1), intensity=50.0),))
+    with GlEngine(bundle, context=gl) as engine:
+        engine.relight([view], state)
+        assert engine._last_target is not None and "gfbo" not in engine._last_target
+        position = engine.gbuffer()[0]
+        covered = position[..., 3] == 1.0  # layer 1: the real surface
+        assert covered.mean() > 0.9
+        z = position[covered, 2] + DOWN.position[2]  # relative to the view: back to world
+        assert np.abs(z).max() < 1e-4
+
+
 def test_close_is_idempotent_and_thread_checked(gl: GlContext, make_bundle: BundleMaker) -> None:
     import threading
 

@@ -274,11 +274,7 @@ class GlEngine:
             # RGBA: llvmpipe uploads and reads back four 8-bit channels ~6× faster than three
             t["captured"] = ctx.texture(size, 4, dtype="f1")
             t["captured"].filter = (ctx.NEAREST, ctx.NEAREST)
-            t["g"] = [ctx.texture(size, 4, dtype="f4") for _ in range(3)]
-            for g in t["g"]:
-                g.filter = (ctx.NEAREST, ctx.NEAREST)
-            t["depth"] = ctx.depth_renderbuffer(size)
-            t["gfbo"] = ctx.framebuffer(t["g"], t["depth"])
+            t["depth"] = ctx.depth_renderbuffer(size)  # the G-buffer's (_gbuffer_targets) too
             t["final"] = ctx.renderbuffer(size, 4, dtype="f1")
             forward = self.settings.forward
             t["depth_fbo"] = ctx.framebuffer(depth_attachment=t["depth"])
@@ -303,6 +299,17 @@ class GlEngine:
             t["final_fbo"] = ctx.framebuffer([t["final"]], t["depth"] if forward else None)
             self._targets[key] = t
         return self._targets[key]
+
+    def _gbuffer_targets(self, t: dict[str, Any]) -> None:
+        """The G-buffer's three float targets and framebuffer in `t`, made when first drawn
+        into: the forward path's frames never are (only `gbuffer()` asks for them)."""
+        if "gfbo" in t:
+            return
+        ctx = self.ctx
+        t["g"] = [ctx.texture(t["final"].size, 4, dtype="f4") for _ in range(3)]
+        for g in t["g"]:
+            g.filter = (ctx.NEAREST, ctx.NEAREST)
+        t["gfbo"] = ctx.framebuffer(t["g"], t["depth"])
 
     def _live_target(self, n: int, w: int, h: int) -> dict[str, Any]:
         """The reduced-resolution pass's float target and depth: `n` views of
@@ -701,6 +708,7 @@ class GlEngine:
         h: int,
     ) -> None:
         ctx = self.ctx
+        self._gbuffer_targets(t)
         fbo = t["gfbo"]
         fbo.use()
         fbo.viewport = (0, 0, len(cameras) * w, h)
@@ -812,7 +820,7 @@ class GlEngine:
             ):
                 if name in tgt:
                     tgt[name].release()
-            for g in tgt["g"]:
+            for g in tgt.get("g", []):
                 g.release()
         self._targets.clear()
         for tgt in self._live_targets.values():
