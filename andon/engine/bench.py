@@ -72,6 +72,12 @@ FULL_ROWS = (
     ),
     # the per-pixel lights' dE on a quarter of the pixels, interpolated within each plane
     Row("moving lights' dE at half resolution, moving", {"live_scale": 2}, moving=True),
+    # both ways of trading a moving light's detail for time that keep filtered shadows
+    Row(
+        "moving lights' dE at half resolution and shadows at 256, moving",
+        {"live_scale": 2, "shadow_moving_resolution": 256},
+        moving=True,
+    ),
     Row("tables through LUT 1024 (not compiled in)", {"closed_tables": False}),
     Row("tables through LUT 256", {"lut_size": 256, "closed_tables": False}),
     Row("tables through LUT 4096", {"lut_size": 4096, "closed_tables": False}),
