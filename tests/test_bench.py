@@ -21,6 +21,8 @@ def test_bench_quick_writes_json_table_and_plot(tmp_path: Path) -> None:
     assert proc.returncode == 0, proc.stderr[-2000:]
     result = json.loads(proc.stdout)
     assert {"renderer", "cpu", "gpu"} <= set(result["machine"])
+    calibration = result["machine"]["calibration"]
+    assert calibration["python_loop_ms"] > 0.0 and calibration["numpy_float32_ms"] > 0.0
     rows = result["rows"]
     assert [r["config"] for r in rows][:2] == [
         "default (lights still)",
@@ -42,4 +44,5 @@ def test_bench_quick_writes_json_table_and_plot(tmp_path: Path) -> None:
     assert json.loads((out / "bench.json").read_text())["rows"] == rows
     table = (out / "bench.md").read_text()
     assert "| default (lights still) | 96×72 |" in table and "null pipeline" in table
+    assert "calibration: Python loop" in table
     assert (out / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -107,8 +107,36 @@ def moving_state(base: LightingState, k: int) -> LightingState:
     return base.model_copy(update={"lights": tuple(lights), "version": base.version + k})
 
 
+def calibration() -> dict[str, float]:
+    """Milliseconds (best of five) of two fixed single-threaded workloads: a pure-Python
+    loop of 10⁶ additions and a float32 NumPy multiply-add over 4·10⁶ elements. Machines
+    sold as one class differ (same core count and renderer, twice the frame time): these
+    let runs on different machines be compared."""
+    x = np.linspace(0.0, 1.0, 4_000_000, dtype=np.float32)
+    y = np.empty_like(x)
+
+    def best(work: Callable[[], object]) -> float:
+        times = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            work()
+            times.append((time.perf_counter() - t0) * 1e3)
+        return min(times)
+
+    def loop() -> int:
+        total = 0
+        for i in range(1_000_000):
+            total += i
+        return total
+
+    return {
+        "python_loop_ms": best(loop),
+        "numpy_float32_ms": best(lambda: np.multiply(x, 1.5, out=y).__iadd__(0.25)),
+    }
+
+
 def machine() -> dict[str, Any]:
-    """CPU, cores and the GL renderer of this machine."""
+    """CPU, cores, the GL renderer of this machine and its `calibration()`."""
     from andon.engine.gl.context import GlContext
 
     cpu = platform.processor() or platform.machine()
@@ -128,6 +156,7 @@ def machine() -> dict[str, Any]:
         "renderer": info.renderer,
         "gl_version": info.version,
         "gpu": None if info.software else info.renderer,
+        "calibration": calibration(),
     }
 
 
@@ -354,7 +383,17 @@ def _add_pass(result: dict[str, Any], times: list[float]) -> None:
 
 def table(result: dict[str, Any]) -> str:
     """The result as a Markdown table."""
-    lines = [
+    m = result.get("machine", {})
+    lines = []
+    if "calibration" in m:
+        c = m["calibration"]
+        lines += [
+            f"Machine: {m.get('cpu')}, {m.get('cores')} cores, {m.get('renderer')}; "
+            f"calibration: Python loop {c['python_loop_ms']:.1f} ms, "
+            f"NumPy float32 {c['numpy_float32_ms']:.1f} ms",
+            "",
+        ]
+    lines += [
         "| setting | resolution | ms median | ms p95 | stereo fps | × null | PSNR dB | within 1 |",
         "|---|---|---:|---:|---:|---:|---:|---:|",
     ]
