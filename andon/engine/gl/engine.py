@@ -659,6 +659,7 @@ class GlEngine:
                 w,
                 h,
                 glare=glare,
+                relit_rects=inner if glare else None,
             )
             t4 = self._sync()
             if glare:

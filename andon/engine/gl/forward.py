@@ -40,8 +40,12 @@ Draw = tuple[Any, Any, int]  # program, vertex array, index of its run of triang
 # colour masks of a glare frame's framebuffer (8-bit codes, unclipped codes, glare layer)
 _ON, _OFF = (True, True, True, True), (False, False, False, False)
 _FINAL_AND_RELIT = (_ON, _ON, _OFF)
+_ONLY_FINAL = (_ON, _OFF, _OFF)
 _ONLY_LAYER = (_OFF, _OFF, _ON)
 _ALL = (_ON, _ON, _ON)
+# window-depth steps (of 2⁻²⁴) by which the pixels given unclipped codes are moved nearer, so
+# that the frame's equality test then passes them by: more than one float32 step near 1
+RELIT_DEPTH_STEPS = 4.0
 
 
 @dataclass(frozen=True)
@@ -290,12 +294,15 @@ class ForwardPath:
         w: int,
         h: int,
         glare: bool = False,
+        relit_rects: Sequence[Rect | None] | None = None,
     ) -> None:
         """Shade every visible pixel after the depth pre-pass; the shells add their own
         depth. `fbo`: the 8-bit frame, or in a `glare` frame its glare framebuffer (8-bit
         codes, unclipped codes as relit.glsl keeps them, glare layer), whose colour masks
         choose the targets: the surfaces write the first two, the shells all three (a
-        software rasteriser finishes its scene whenever the framebuffer changes)."""
+        software rasteriser finishes its scene whenever the framebuffer changes).
+        `relit_rects`: each view's rectangle (None: none) outside which no unclipped code
+        is read (the glare's inner rectangles): the surfaces write them only there."""
         ctx = self.ctx
         for prog in programs.all():
             if "u_output_scale" in members(prog):  # not the reduced-resolution pass's
@@ -304,11 +311,22 @@ class ForwardPath:
         ctx.depth_func = "=="
         fbo.depth_mask = False
         fbo.use()
+        draws = [*programs.reversed_groups, (*programs.background, -1)]
         if glare:
             fbo.color_mask = _FINAL_AND_RELIT
-        self._draw_groups(
-            [*programs.reversed_groups, (*programs.background, -1)], cameras, fbo, w, h
-        )
+            if relit_rects is not None:
+                # inside the rectangles first, both targets, their depth written a few steps
+                # nearer (ties still go to the last drawn, as with the equality test); the
+                # frame's draw then writes the 8-bit codes only and passes those pixels by
+                ctx.depth_func = "<="
+                fbo.depth_mask = True
+                ctx.polygon_offset = (0.0, -RELIT_DEPTH_STEPS)
+                self._draw_groups(draws, cameras, fbo, w, h, relit_rects)
+                ctx.polygon_offset = (0.0, 0.0)
+                fbo.depth_mask = False
+                ctx.depth_func = "=="
+                fbo.color_mask = _ONLY_FINAL
+        self._draw_groups(draws, cameras, fbo, w, h)
         if glare:
             fbo.color_mask = _ALL
         # shells are not in the pre-pass: they write their depth over what they hide
@@ -319,13 +337,24 @@ class ForwardPath:
             draw_shells(*programs.shell, cam, slot_lights, self.material_index)
 
     def _draw_groups(
-        self, draws: Sequence[Draw], cameras: Sequence[Camera], fbo: Any, w: int, h: int
+        self,
+        draws: Sequence[Draw],
+        cameras: Sequence[Camera],
+        fbo: Any,
+        w: int,
+        h: int,
+        scissors: Sequence[Rect | None] | None = None,
     ) -> None:
         """Each draw (its run of triangles; -1: a full-screen triangle) in every view of
-        `fbo` (`w`×`h` each, side by side)."""
+        `fbo` (`w`×`h` each, side by side); with `scissors`, only inside each view's
+        rectangle (None: that view not at all)."""
         # each program draws every view before the next is bound: half the program changes
         for prog, vao, run in draws:
             for i, cam in enumerate(cameras):
+                if scissors is not None:
+                    if scissors[i] is None:
+                        continue
+                    fbo.scissor = scissors[i]
                 if run >= 0:
                     # run `run` of view i's part, in that part's reversed order
                     first, length, runs = self._view_runs[i]
@@ -341,6 +370,8 @@ class ForwardPath:
                 if "u_inv_exposure" in members(prog):  # CG objects do not read the capture
                     prog["u_inv_exposure"].value = 1.0 / cam.view.exposure
                 vao.render(first=span[0], vertices=span[1])
+        if scissors is not None:
+            fbo.scissor = None
 
     def glare_rects(
         self, footprints: Sequence[Rect | None], sigma_px: tuple[float, float], w: int, h: int
