@@ -271,19 +271,12 @@ class ForwardPath:
         of `w`×`h` side by side (the reduced size): its own depth pre-pass, then each
         visible pixel once (live.glsl)."""
         self.depth_prepass(cameras, fbo, w, h, alpha=1e30)  # a plane key nothing matches
-        ctx = self.ctx
-        ctx.depth_func = "=="
+        self.ctx.depth_func = "=="
         fbo.depth_mask = False
-        for run in reversed(range(len(self._runs))):
-            prog, vao = programs.live[self._layer(run)]
-            for i, cam in enumerate(cameras):
-                first, length, runs = self._view_runs[i]
-                start, count = (int(x) for x in runs[run])
-                if count == 0:
-                    continue
-                fbo.viewport = (i * w, 0, w, h)
-                geometry_uniforms(prog, cam)
-                vao.render(first=3 * (first + length - start - count), vertices=3 * count)
+        draws = [
+            (*programs.live[self._layer(run)], run) for run in reversed(range(len(self._runs)))
+        ]
+        self._draw_groups(draws, cameras, fbo, w, h)
 
     def shade(
         self,
