@@ -98,6 +98,8 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
         build_program(gl.ctx, "relight.glsl", dict(defines, **slots)).release()
         for layer in (1, 2):
             build_program(gl.ctx, "forward.glsl", dict(defines, LAYER=layer, **slots)).release()
+            moving = dict(defines, LAYER=layer, SLOT_SHADOW_MOVING="1, 0", **slots)
+            build_program(gl.ctx, "forward.glsl", moving).release()
             live = dict(defines, LAYER=layer, **slots)
             build_program(gl.ctx, "forward.glsl", dict(live, LIVE_REDUCED=True)).release()
             build_program(gl.ctx, "live.glsl", dict(live, LIVE_PASS=True)).release()
@@ -819,6 +821,43 @@ def test_receiver_constants_reproduce_the_tiles_window_depth_and_texel() -> None
         assert (half, lo, hi) == (256 / 1024, 0.5 / 1024, 511.5 / 1024)
     slot = ShadowSlot(0, SHADOW_PARABOLOID, far=9.0, tan_half=1.0, resolution=256, near=0.0)
     assert slot.receiver_constants(256)[:3] == (1.0 / 9.0, 0.0, 4.0 / 256)
+
+
+def test_moving_tiles_cleared_together_are_drawn_again(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """Moving lights' tiles share a texture cleared whole when any is drawn: a light
+    waiting for its turn at full resolution while another moves draws its tile again, and
+    every frame's shadows still agree with the reference."""
+    scene = make_bundle(
+        {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.3), (0.2, 0.2, 0.4))}
+    )
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    view = View(np.full((INTR.height, INTR.width, 3), 90, np.uint8), INTR, DOWN)
+
+    def spot(sid: str, x: float, y: float) -> SpotLight:
+        return SpotLight(
+            id=sid,
+            position=(x, y, 1.4),
+            direction=(-x, -y, -1.4),
+            intensity=40.0,
+            outer_angle=40,
+            inner_angle=30,
+        )
+
+    a, b = spot("a", -0.6, 0.0), spot("b", 0.6, 0.0)
+    c = [spot("c", 0.0, y) for y in (0.6, 0.65)]
+    frames = (((a, b, c[0]), 3), ((a, b, c[1]), 3), ((a, b, c[1]), 1), ((a, b, c[1]), 1))
+    with GlEngine(bundle, context=gl) as engine:
+        for k, (lights, tiles) in enumerate(frames):
+            # frame 1: a gets full resolution, b waits but c moves, so b is drawn again
+            state = LightingState(lights=lights, version=k)
+            (out,) = engine.relight([view], state)
+            assert engine.stats.shadow_tiles_rendered == tiles, k
+            (r,) = ref.relight([view], state)
+            agree = compare(out, r, view, state, ref)
+            assert agree.unexplained == 0 and agree.interior_max <= 1, (k, agree)
 
 
 def test_moving_cube_maps_render_only_faces_in_view_and_change_nothing(

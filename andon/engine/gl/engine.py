@@ -75,6 +75,7 @@ TEXTURE_UNITS = {
     "u_baked": 9,
     "u_cached_cg": 10,
     "u_live": 11,
+    "u_shadow_moving": 12,
 }
 
 
@@ -88,12 +89,13 @@ def _slot_defines(
     `ies_use(file)`: that file's SLOT_IES code and curve (`_ies_kind`)."""
     if not lights:
         return {}
-    kinds, shadows, ies = [], [], []
+    kinds, shadows, moving, ies = [], [], [], []
     curves: dict[int, str] = {}
     for i, light in enumerate(lights):
         slot = shadow_slots.get(light.id)
         kinds.append(str(int(KIND_CODE[light.kind])))
         shadows.append("0" if slot is None else str(int(slot.kind)))
+        moving.append("1" if slot is not None and slot.moving else "0")
         if light.ies is None:
             ies.append("0")
             continue
@@ -106,6 +108,8 @@ def _slot_defines(
         "SLOT_SHADOWS": ", ".join(shadows),
         "SLOT_IES": ", ".join(ies),
     }
+    if "1" in moving:  # some slot's tiles are in the moving lights' texture (shadows.py)
+        out["SLOT_SHADOW_MOVING"] = ", ".join(moving)
     if curves:
         for i, curve in curves.items():
             out[f"IES_F{i}(t)"] = curve
@@ -406,7 +410,11 @@ class GlEngine:
                 -1.0 if slot is None else float(slot.first_tile),
                 0.0 if slot is None else float(slot.kind),
             )
-            shadow = (0.0,) * 7 if slot is None else slot.receiver_constants(self.shadows.res)
+            shadow = (
+                (0.0,) * 7
+                if slot is None
+                else slot.receiver_constants(self.shadows.cell_size(slot))
+            )
             row[6] = shadow[:4]
             row[7] = (cone, *shadow[4:])
         return out.astype(np.float32)
@@ -774,6 +782,8 @@ class GlEngine:
         if shadow_slots:
             bind("u_shadow", self.shadows.texture)
             u["u_atlas"] = self.shadows.atlas_uniform
+            if any(s.moving for s in shadow_slots.values()):
+                bind("u_shadow_moving", self.shadows.moving_texture)
         if (cached or folded) and self.illum is not None:
             bind("u_cached", self.illum.sum)
         if cached and self.cg_illum is not None:

@@ -13,6 +13,10 @@ fetch). Tiles are rendered relative to the scene anchor and re-rendered only whe
 light's position, aim or cone changed: a still light costs nothing per frame. A light that
 changed is rendered at `shadow_moving_resolution` (cheaper, softer edges while it moves);
 once it is unchanged its tiles are rendered again at full resolution, one light a frame.
+Tiles at the moving resolution live in a texture of their own (the atlas's layout, cells of
+that resolution), cleared whole whenever one of them is drawn — then every light on moving
+tiles draws its own again —, since a software rasteriser clears a scissored tile by drawing
+it but a whole texture as memory.
 At the lower resolution a cube map renders only the faces that can hold a point the views
 see (their frusta, `visible_faces`); a face a later view needs is rendered when it is needed.
 Full-resolution tiles are always whole: only those serve the illuminance map. Perspective
@@ -87,6 +91,7 @@ class ShadowSlot:
     tan_half: float
     resolution: int  # texels a side of each of its tiles (≤ the atlas's tile size)
     near: float
+    moving: bool = False  # in the moving lights' texture (cells of `resolution`), not the atlas
 
     def receiver_constants(self, tile_size: int) -> tuple[float, ...]:
         """What a receiver needs of this slot (lights.glsl `visibility`), worked out once
@@ -142,11 +147,18 @@ class ShadowAtlas:
         self.res = settings.shadow_resolution
         self.texture: Any = None
         self.fbo: Any = None
+        # tiles at the moving resolution live in a texture of their own with the atlas's
+        # layout, cleared whole (llvmpipe clears a scissored tile by drawing it; a whole
+        # texture it clears as memory)
+        self.moving_texture: Any = None
+        self._moving_fbo: Any = None
         self.cols = 0
         self.rows = 0
         # what each tile holds now: (light key, face, resolution) — a light is cached when
         # its tiles still hold its key, whatever other lights were drawn since
         self._content: list[tuple[Any, int, int] | None] = []
+        self._moving: list[tuple[Any, int] | None] = []  # (light key, face) of moving tiles
+        self._keys: dict[str, Any] = {}  # each light's key in the last frame
         self._programs: dict[bool, tuple[Any, Any]] = {}
         # a light's perspective tiles leave out the back faces of closed parts it is outside
         # of (solids.py) and the supporting faces it is inside of (supporting.py), over an
@@ -174,19 +186,38 @@ class ShadowAtlas:
             return False
         cols = max(1, math.ceil(math.sqrt(tiles)))
         rows = max(1, math.ceil(tiles / cols))
-        if self.texture is not None:
-            self.fbo.release()
-            self.texture.release()
-        self.texture = self.ctx.depth_texture((cols * self.res, rows * self.res))
-        self.texture.compare_func = "<="
-        nearest = self.settings.shadow_filter == "nearest"
-        f = self.ctx.NEAREST if nearest else self.ctx.LINEAR
-        self.texture.filter = (f, f)
-        self.texture.repeat_x = self.texture.repeat_y = False
-        self.fbo = self.ctx.framebuffer(depth_attachment=self.texture)
+        self._release_textures()
+        self.texture, self.fbo = self._depth_target(cols * self.res, rows * self.res)
+        moving = self._moving_res
+        if moving < self.res:
+            self.moving_texture, self._moving_fbo = self._depth_target(cols * moving, rows * moving)
         self.cols, self.rows = cols, rows
         self._content = [None] * (cols * rows)
+        self._moving = [None] * (cols * rows)
         return True
+
+    @property
+    def _moving_res(self) -> int:
+        return min(self.settings.shadow_moving_resolution or self.res, self.res)
+
+    def _depth_target(self, width: int, height: int) -> tuple[Any, Any]:
+        tex = self.ctx.depth_texture((width, height))
+        tex.compare_func = "<="
+        f = self.ctx.NEAREST if self.settings.shadow_filter == "nearest" else self.ctx.LINEAR
+        tex.filter = (f, f)
+        tex.repeat_x = tex.repeat_y = False
+        return tex, self.ctx.framebuffer(depth_attachment=tex)
+
+    def _release_textures(self) -> None:
+        for fbo, tex in ((self.fbo, self.texture), (self._moving_fbo, self.moving_texture)):
+            if tex is not None:
+                fbo.release()
+                tex.release()
+        self.texture = self.fbo = self.moving_texture = self._moving_fbo = None
+
+    def cell_size(self, slot: ShadowSlot) -> int:
+        """Texels a side of the cells of the texture `slot` lives in."""
+        return slot.resolution if slot.moving else self.res
 
     @property
     def atlas_uniform(self) -> tuple[float, float, float, float]:
@@ -212,43 +243,54 @@ class ShadowAtlas:
             return {}
         self._ensure(need)
         slots: dict[str, ShadowSlot] = {}
-        tile = 0
         full = self.res
-        moving = min(self.settings.shadow_moving_resolution or full, full)
+        moving = self._moving_res
+        keys = {}
+        # first the lights whose full-resolution tiles hold them, or that stood still since
+        # the last frame and get them now (one light a frame, so that lights stopping
+        # together do not make one slow frame); the others take moving tiles
+        pending: list[tuple[AnyLight, int, Any, set[int], NDArray[np.bool_]]] = []
         upgraded = False
+        tile = 0
         for light in lights:
             idle = self._idle(light, rel_shells)
             key = (*self._key(light), idle.tobytes())
+            keys[light.id] = key
             n = self._tiles(light)
-            held = self._content[tile : tile + n]
-            if held == [(key, k, full) for k in range(n)]:
-                slots[light.id] = self._slot(light, tile, full)
-                tile += n
+            first = tile
+            tile += n
+            if self._content[first : first + n] == [(key, k, full) for k in range(n)]:
+                slots[light.id] = self._slot(light, first, full)
+                continue
+            if moving == full or (not upgraded and self._keys.get(light.id) == key):
+                slots[light.id] = self._render(light, first, full, set(range(n)), idle)
+                self._content[first : first + n] = [(key, k, full) for k in range(n)]
+                upgraded = upgraded or moving < full
                 continue
             faces = set(range(n))
-            if moving < full and frusta is not None and n == 6:
+            if frusta is not None and n == 6:
                 faces = visible_faces(np.asarray(light.position, dtype=np.float64), frusta)
-            drawn = any(h is not None and h[0] == key for h in held)  # unmoved since drawn
-            if drawn and all(held[k] == (key, k, moving) for k in faces):
-                # still since last frame: now worth the full resolution — one light a
-                # frame, so that lights stopping together do not make one slow frame
-                if upgraded:
-                    slots[light.id] = self._slot(light, tile, moving)
-                else:
-                    slots[light.id] = self._render(light, tile, full, set(range(n)), idle)
-                    self._content[tile : tile + n] = [(key, k, full) for k in range(n)]
-                    upgraded = True
-            else:
-                # moved (or a view turned to faces not drawn yet): the faces in view
-                todo = {k for k in faces if held[k] != (key, k, moving)}
-                stale = {k for k, h in enumerate(held) if h is None or h[0] != key}
-                slots[light.id] = self._render(light, tile, moving, todo, idle)
-                for k in range(n):
-                    if k in todo:
-                        self._content[tile + k] = (key, k, moving)
-                    elif k in stale:
-                        self._content[tile + k] = None
-            tile += n
+            pending.append((light, first, key, faces, idle))
+        self._keys = keys
+        # moving tiles: when any must be drawn the texture is cleared whole, so every light
+        # on moving tiles draws the faces it needs again (a light waiting for its turn at
+        # full resolution while another moves: rare)
+        held = all(
+            self._moving[first + k] == (key, k)
+            for _, first, key, faces, _ in pending
+            for k in faces
+        )
+        if pending and not held:
+            self._moving_fbo.use()
+            self._moving_fbo.clear(depth=1.0)
+            self._moving = [None] * len(self._moving)
+        for light, first, key, faces, idle in pending:
+            if held:
+                slots[light.id] = self._slot(light, first, moving, True)
+                continue
+            slots[light.id] = self._render(light, first, moving, faces, idle)
+            for k in faces:
+                self._moving[first + k] = (key, k)
         return slots
 
     def _key(self, light: AnyLight) -> tuple[Any, ...]:
@@ -272,14 +314,16 @@ class ShadowAtlas:
             return np.zeros(len(faces.index), dtype=bool)
         return faces.idle(np.asarray(light.position, dtype=np.float64) - self.gpu.anchor, shells)
 
-    def _slot(self, light: AnyLight, first_tile: int, resolution: int) -> ShadowSlot:
+    def _slot(
+        self, light: AnyLight, first_tile: int, resolution: int, moving: bool = False
+    ) -> ShadowSlot:
         far = self._far(np.asarray(light.position, dtype=np.float64))
         near = max(light.radius, far * SHADOW_NEAR_RATIO)
         if isinstance(light, SpotLight):
             tan_half = math.tan(math.radians(min(light.outer_angle + SPOT_MARGIN_DEG, 89.0)))
-            return ShadowSlot(first_tile, SHADOW_SPOT, far, tan_half, resolution, near)
+            return ShadowSlot(first_tile, SHADOW_SPOT, far, tan_half, resolution, near, moving)
         kind = SHADOW_CUBE if self.settings.shadow_kind == "cube" else SHADOW_PARABOLOID
-        return ShadowSlot(first_tile, kind, far, 1.0, resolution, near)
+        return ShadowSlot(first_tile, kind, far, 1.0, resolution, near, moving)
 
     def _far(self, lp: NDArray[np.float64]) -> float:
         corners = box_corners(*self.gpu.bbox)
@@ -294,15 +338,18 @@ class ShadowAtlas:
         idle: NDArray[np.bool_],
     ) -> ShadowSlot:
         """Render the tiles `faces` (indices among the light's tiles) of `light`, without
-        the supporting faces `idle` (`_idle`)."""
+        the supporting faces `idle` (`_idle`): into the atlas at full resolution, each tile
+        cleared first, otherwise into the moving texture (cleared whole by `update`)."""
         anchor = self.gpu.anchor
         lp = np.asarray(light.position, dtype=np.float64)
         basis = photometric_frame(light.direction, light.roll)
         rel = lp - anchor
-        self.fbo.use()
+        moving = resolution < self.res
+        fbo = self._moving_fbo if moving else self.fbo
+        fbo.use()
         self.ctx.enable(self.ctx.DEPTH_TEST)
         self.ctx.disable(self.ctx.CULL_FACE)
-        slot = self._slot(light, first_tile, resolution)
+        slot = self._slot(light, first_tile, resolution, moving)
         far, near = slot.far, slot.near
         views: list[tuple[NDArray[np.float64], NDArray[np.float64] | None]]
         if slot.kind == SHADOW_SPOT:
@@ -328,9 +375,11 @@ class ShadowAtlas:
             if k not in faces:
                 continue
             t = first_tile + k
-            vp = ((t % self.cols) * self.res, (t // self.cols) * self.res, resolution, resolution)
-            self.fbo.viewport = vp
-            self.fbo.clear(depth=1.0, viewport=vp)
+            cell = resolution if moving else self.res
+            vp = ((t % self.cols) * cell, (t // self.cols) * cell, resolution, resolution)
+            fbo.viewport = vp
+            if not moving:
+                fbo.clear(depth=1.0, viewport=vp)
             if proj is None:
                 prog["u_basis_x"].value = tuple(rows[0])
                 prog["u_basis_y"].value = tuple(rows[1])
@@ -369,7 +418,4 @@ class ShadowAtlas:
             vao.release()
             prog.release()
         self._programs.clear()
-        if self.texture is not None:
-            self.fbo.release()
-            self.texture.release()
-            self.texture = None
+        self._release_textures()

@@ -29,6 +29,11 @@ const int SLOT_IES_USE[N_LIGHTS] = int[N_LIGHTS](SLOT_IES);
 #define KIND_OF(i) SLOT_KIND[i]
 #define SHADOW_OF(i) SLOT_SHADOW[i]
 #define IES_OF(i) SLOT_IES_USE[i]
+#if defined SLOT_SHADOW_MOVING
+// slots whose tiles are in the moving lights' texture (shadows.py) rather than the atlas
+const int SLOT_MOVING[N_LIGHTS] = int[N_LIGHTS](SLOT_SHADOW_MOVING);
+#define MOVING_OF(i) (SLOT_MOVING[i] != 0)
+#endif
 #else
 #define KIND_OF(i) int(u_lights[(i) * LIGHT_ROWS + 2].w)
 #define SHADOW_OF(i) (u_lights[(i) * LIGHT_ROWS + 5].z >= 0.0 ? int(u_lights[(i) * LIGHT_ROWS + 5].w) : 0)
@@ -41,6 +46,9 @@ uniform vec2 u_ies_size;
 #if defined HAS_SHADOWS
 uniform sampler2DShadow u_shadow; // the atlas of square tiles
 uniform vec4 u_atlas;             // (columns, 1 / columns, 1 / rows, 0)
+#if defined MOVING_OF
+uniform sampler2DShadow u_shadow_moving;  // the moving lights' tiles, the atlas's layout
+#endif
 
 // Visibility of light slot i from a receiver with unit normal n at v = light − receiver
 // (`dist`: |v|, which the caller has). The receiver is moved 1.5 shadow texels along its
@@ -91,6 +99,10 @@ float visibility(int i, vec3 v, vec3 n, float dist) {
     float row = floor((tile + 0.5) * u_atlas.y);
     vec2 cell = vec2(tile - u_atlas.x * row, row);
     vec2 uv = (cell + clamp(st * f.y + f.y, vec2(f.z), vec2(f.w))) * u_atlas.yz;
+#if defined MOVING_OF
+    // a constant per slot once the light loop is written out: one fetch is left
+    if (MOVING_OF(i)) return texture(u_shadow_moving, vec3(uv, clamp(ref, 0.0, 1.0)));
+#endif
     return texture(u_shadow, vec3(uv, clamp(ref, 0.0, 1.0)));
 }
 #endif
