@@ -188,9 +188,6 @@ class ShadowAtlas:
         rows = max(1, math.ceil(tiles / cols))
         self._release_textures()
         self.texture, self.fbo = self._depth_target(cols * self.res, rows * self.res)
-        moving = self._moving_res
-        if moving < self.res:
-            self.moving_texture, self._moving_fbo = self._depth_target(cols * moving, rows * moving)
         self.cols, self.rows = cols, rows
         self._content = [None] * (cols * rows)
         self._moving = [None] * (cols * rows)
@@ -281,6 +278,9 @@ class ShadowAtlas:
             for k in faces
         )
         if pending and not held:
+            if self.moving_texture is None:  # made when a light first moves
+                size = (self.cols * moving, self.rows * moving)
+                self.moving_texture, self._moving_fbo = self._depth_target(*size)
             self._moving_fbo.use()
             self._moving_fbo.clear(depth=1.0)
             self._moving = [None] * len(self._moving)
