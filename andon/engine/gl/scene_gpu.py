@@ -50,8 +50,9 @@ class GpuSettings:
     cg_map_texel: float = 0.004  # m per texel of the CG objects' charts
     forward: bool = True  # shade while rasterising (depth pre-pass) instead of a G-buffer pass
     # forward path: the per-pixel (moving) lights' ΔE worked out at 1/live_scale of the
-    # frame's resolution in each direction, interpolated per pixel (1: at every pixel, exact;
-    # 2: a quarter of the pixels, blurred across edges, docs/benchmarks.md)
+    # frame's resolution in each direction, interpolated per pixel within its own plane (1: at
+    # every pixel, exact; 2: a quarter of the pixels, shadow and cone edges blurred,
+    # docs/engine.md)
     live_scale: int = 1
     # m: grid pitch on which large surface triangles are split, so that the forward passes
     # evaluate each per-pixel light only on the triangles it can reach (reach.py). 0 (every
