@@ -142,18 +142,27 @@ def _ies_curve(phot: Any) -> str | None:
     return f"(((t) >= {lo!r} && (t) <= {hi!r}) ? {body} : 0.0)"
 
 
-def _upload(texture: Any, views: Sequence[View]) -> None:
-    """Write the views' RGB images side by side into the RGBA `texture`."""
-    side = np.concatenate([v.image for v in views], axis=1)
-    texture.write(cv2.cvtColor(side, cv2.COLOR_RGB2RGBA).tobytes())
+def _upload(texture: Any, views: Sequence[View], staging: NDArray[np.uint8]) -> None:
+    """Write the views' RGB images side by side into the RGBA `texture`, through `staging`,
+    an (h, n·w, 4) uint8 host buffer kept with the texture: fresh arrays of a frame's size
+    each frame cost more in page faults than the conversion itself (≈ 2 ms a stereo frame)."""
+    w = views[0].intrinsics.width
+    for i, v in enumerate(views):
+        part = staging[:, i * w : (i + 1) * w]
+        out = cv2.cvtColor(v.image, cv2.COLOR_RGB2RGBA, dst=part)
+        if not np.shares_memory(out, part):  # OpenCV chose not to write in place
+            part[...] = out
+    texture.write(staging)
 
 
-def _read_back(fbo: Any, n: int, w: int, h: int) -> list[NDArray[np.uint8]]:
-    """The (h, w, 3) RGB images of `n` views side by side in `fbo` (8-bit RGBA)."""
-    raw = fbo.read(components=4, dtype="f1")
-    image = np.frombuffer(raw, dtype=np.uint8).reshape(h, n * w, 4)
+def _read_back(
+    fbo: Any, n: int, w: int, h: int, staging: NDArray[np.uint8]
+) -> list[NDArray[np.uint8]]:
+    """The (h, w, 3) RGB images of `n` views side by side in `fbo` (8-bit RGBA), read
+    through the (h, n·w, 4) uint8 host buffer `staging`; the images are new arrays."""
+    fbo.read_into(staging, components=4, dtype="f1")
     return [
-        np.asarray(cv2.cvtColor(image[:, i * w : (i + 1) * w], cv2.COLOR_RGBA2RGB), np.uint8)
+        np.asarray(cv2.cvtColor(staging[:, i * w : (i + 1) * w], cv2.COLOR_RGBA2RGB), np.uint8)
         for i in range(n)
     ]
 
@@ -278,6 +287,8 @@ class GlEngine:
             # RGBA: llvmpipe uploads and reads back four 8-bit channels ~6× faster than three
             t["captured"] = ctx.texture(size, 4, dtype="f1")
             t["captured"].filter = (ctx.NEAREST, ctx.NEAREST)
+            # host memory the frames are uploaded and read back through (_upload)
+            t["staging"] = np.empty((height, width, 4), dtype=np.uint8)
             t["depth"] = ctx.depth_renderbuffer(size)  # the G-buffer's (_gbuffer_targets) too
             t["final"] = ctx.renderbuffer(size, 4, dtype="f1")
             forward = self.settings.forward
@@ -528,7 +539,7 @@ class GlEngine:
         self.gl.check_thread()
         (w, h), n = (views[0].intrinsics.width, views[0].intrinsics.height), len(views)
         t = self._targets_for(n * w, h, False)
-        _upload(t["captured"], views)
+        _upload(t["captured"], views, t["staging"])
         if "copy" not in self._relight_named:
             prog = build_program(self.ctx, "copy.glsl")
             self._relight_named["copy"] = (prog, self.ctx.vertex_array(prog, []))
@@ -539,7 +550,7 @@ class GlEngine:
         t["final_fbo"].viewport = (0, 0, n * w, h)
         self.ctx.disable(self.ctx.DEPTH_TEST)
         vao.render(vertices=3)
-        return _read_back(t["final_fbo"], n, w, h)
+        return _read_back(t["final_fbo"], n, w, h, t["staging"])
 
     def gbuffer(self) -> list[NDArray[np.float32]]:
         """The last frame's G-buffer as (h, n·w, 4) float32 arrays: position (relative to the
@@ -588,7 +599,7 @@ class GlEngine:
         self._last_target = t
 
         t0 = time.perf_counter()
-        _upload(t["captured"], views)
+        _upload(t["captured"], views, t["staging"])
         self.gpu.update_baked(state.time)
         t1 = self._sync()
 
@@ -696,7 +707,7 @@ class GlEngine:
                     t["relit"], t["layer"], w, (sx, sy), state.glare.strength, t["composite_fbo"]
                 )
         t5 = self._sync()
-        out = _read_back(t["final_fbo"], n, w, h)
+        out = _read_back(t["final_fbo"], n, w, h, t["staging"])
         t6 = time.perf_counter()
         self.gl.collect()
         stats.upload_ms = (t1 - t0) * 1e3
