@@ -3,17 +3,45 @@
 EGL through moderngl/glcontext: the NVIDIA driver where there is a GPU, Mesa's llvmpipe
 where there is none (real OpenGL 4.5, not a mock). Every GL object of the engine is created
 from this context on the thread that created it; `check_thread` guards that rule.
+
+moderngl holds Python's global interpreter lock through every GL call, also while the
+driver waits for the rasteriser (llvmpipe's threads, or the GPU) to finish what a draw or a
+read-back depends on — most of a frame. The owner thread therefore waits with `wait()`
+where the driver would: it releases the lock, so the other Python threads of the process
+(the server's event loop, its sessions) run while a frame is rasterised.
 """
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
+import functools
 import os
 import threading
+from collections.abc import Callable
 from dataclasses import dataclass
 from types import TracebackType
 from typing import Any
 
 REQUIRED_GL = 330
+
+
+@functools.cache
+def _unlocked_finish(backend: str) -> Callable[[], None] | None:
+    """glFinish of the calling thread's current context, looked up through EGL (the entry
+    point dispatches per thread, so one lookup serves every context) and called through
+    ctypes, which releases the interpreter lock for the call; None where it cannot be."""
+    if backend != "egl":
+        return None
+    try:
+        egl = ctypes.CDLL(ctypes.util.find_library("EGL") or "libEGL.so.1")
+        lookup = egl.eglGetProcAddress
+    except (OSError, AttributeError):
+        return None
+    lookup.restype = ctypes.c_void_p
+    lookup.argtypes = [ctypes.c_char_p]
+    address = lookup(b"glFinish")
+    return ctypes.CFUNCTYPE(None)(address) if address else None
 
 
 class GlError(RuntimeError):
@@ -62,6 +90,7 @@ class GlContext:
                 f"libgl1 libgl1-mesa-dri)"
             ) from None
         self.ctx.gc_mode = "context_gc"
+        self._finish = _unlocked_finish(backend)
         # A framebuffer that outlives every engine: bound before an engine releases its own,
         # since moderngl re-binds the last framebuffer after creating one, and re-binding a
         # deleted one is GL_INVALID_OPERATION.
@@ -73,6 +102,16 @@ class GlContext:
         """Raise GlError when called from a thread other than the owner."""
         if threading.get_ident() != self._owner:
             raise GlError("the GL context is used from a thread that does not own it")
+
+    def wait(self) -> None:
+        """Return when the GL has finished everything submitted so far, letting the other
+        Python threads run meanwhile (moderngl's own `finish()` and every call the driver
+        blocks in hold the interpreter lock). Owner thread only."""
+        self.check_thread()
+        if self._finish is not None:
+            self._finish()
+        else:
+            self.ctx.finish()
 
     @property
     def info(self) -> GlInfo:

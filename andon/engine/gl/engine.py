@@ -221,7 +221,7 @@ class GlEngine:
         self.scene = bundle.scene
         self.gpu = SceneGpu(self.ctx, bundle, self.settings)
         self.shadows = ShadowAtlas(self.ctx, self.gpu, self.settings)
-        self.glare = GlarePass(self.ctx, self.settings)
+        self.glare = GlarePass(self.ctx, self.settings, self.gl.wait)
         self.forward = ForwardPath(
             self.ctx,
             self.gpu,
@@ -259,9 +259,11 @@ class GlEngine:
         self.cg_illum: IlluminanceMap | None = None
         if self.settings.illum_map and bundle.surface.uv is not None:
             res = self.settings.illum_map_resolution
-            self.illum = IlluminanceMap(self.ctx, self.gpu, (res, res), layer=1)
+            self.illum = IlluminanceMap(self.ctx, self.gpu, (res, res), 1, self.gl.wait)
             if self.gpu.cg_atlas_size is not None:
-                self.cg_illum = IlluminanceMap(self.ctx, self.gpu, self.gpu.cg_atlas_size, layer=2)
+                self.cg_illum = IlluminanceMap(
+                    self.ctx, self.gpu, self.gpu.cg_atlas_size, 2, self.gl.wait
+                )
         self._still: dict[str, tuple[Any, int]] = {}
         self._baked_still: tuple[Any, int] = (None, 0)
         self.stats = FrameStats()
@@ -550,6 +552,7 @@ class GlEngine:
         t["final_fbo"].viewport = (0, 0, n * w, h)
         self.ctx.disable(self.ctx.DEPTH_TEST)
         vao.render(vertices=3)
+        self.gl.wait()
         return _read_back(t["final_fbo"], n, w, h, t["staging"])
 
     def gbuffer(self) -> list[NDArray[np.float32]]:
@@ -563,6 +566,7 @@ class GlEngine:
             cameras, slot_lights, eye_w, eye_h = self._last_frame
             self._render_gbuffer(cameras, slot_lights, t, eye_w, eye_h)
         w, h = t["g"][0].size
+        self.gl.wait()
         return [np.frombuffer(g.read(), dtype=np.float32).reshape(h, w, 4) for g in t["g"]]
 
     def relight(self, views: Sequence[View], state: LightingState) -> list[NDArray[np.uint8]]:
@@ -662,14 +666,21 @@ class GlEngine:
                 uniforms["u_live_inset"] = 0.5 / live_t["size"][0]
             for prog in programs.all():
                 self._apply(prog, uniforms)
+            # a pass that samples what this frame drew before it waits for it here (the
+            # driver would, holding the interpreter lock: context.py); the depth pre-pass
+            # is only depth-tested against, so the shading pass is set up while it runs
             if defines["LIVE_REDUCED"]:
                 lw, lh = live_t["size"][0] // n, live_t["size"][1]
+                if stats.shadow_tiles_rendered:
+                    self.gl.wait()
                 self.forward.live_pass(programs, cameras, live_t["fbo"], lw, lh)
             sigma = sigma_pixels(state.glare.sigma, views[0].intrinsics)
             if glare:
                 # the shading pass writes the shells' codes into the cleared glare layer
                 inner, outer = self.forward.glare_rects(footprints, sigma, w, h)
                 self.forward.clear_layer(t["glare_fbo"], outer)
+            if stats.shadow_tiles_rendered or defines["LIVE_REDUCED"]:
+                self.gl.wait()
             self.forward.shade(
                 programs,
                 cameras,
@@ -687,6 +698,7 @@ class GlEngine:
             self._render_gbuffer(cameras, slot_lights, t, w, h)
             t3 = self._sync()
             prog, vao = self._relight_program(defines)
+            self.gl.wait()  # the G-buffer and shadow tiles it samples
             self._apply(
                 prog,
                 self._frame_uniforms(
@@ -707,6 +719,7 @@ class GlEngine:
                     t["relit"], t["layer"], w, (sx, sy), state.glare.strength, t["composite_fbo"]
                 )
         t5 = self._sync()
+        self.gl.wait()
         out = _read_back(t["final_fbo"], n, w, h, t["staging"])
         t6 = time.perf_counter()
         self.gl.collect()

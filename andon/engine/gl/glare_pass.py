@@ -6,6 +6,7 @@ to the relit frame with the state's strength."""
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -33,11 +34,13 @@ def glare_plan(
 
 
 class GlarePass:
-    """Owns the glare programs and the ping-pong textures of each level."""
+    """Owns the glare programs and the ping-pong textures of each level. `wait`
+    (GlContext.wait) runs before each pass: every pass reads what the one before drew."""
 
-    def __init__(self, ctx: Any, settings: GpuSettings) -> None:
+    def __init__(self, ctx: Any, settings: GpuSettings, wait: Callable[[], None]) -> None:
         self.ctx = ctx
         self.settings = settings
+        self._wait = wait
         self._programs: dict[tuple[str, int], Any] = {}
         self._vao: dict[tuple[str, int], Any] = {}
         self._targets: dict[tuple[int, int, int], tuple[Any, Any]] = {}
@@ -101,6 +104,7 @@ class GlarePass:
         k, _, _ = glare_plan(sigma, eye_width, h, self.settings.glare_max_sigma)
 
         def draw(vao: Any, fbo: Any, scale: int, inner: bool = False) -> None:
+            self._wait()
             if regions is None:
                 vao.render(vertices=3)
                 return

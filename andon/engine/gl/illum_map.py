@@ -80,10 +80,19 @@ def padded_rows(
 class IlluminanceMap:
     """Per-light texel maps of one layer's triangles (1 surface, 2 CG) in an atlas of
     `size` (width, height) texels, and their sum. Owned by the engine on its GL thread;
-    `release()` frees everything."""
+    `release()` frees everything. `wait` (GlContext.wait) runs before each pass that samples
+    what was drawn before it (a light's shadow tiles, the maps), and after the last."""
 
-    def __init__(self, ctx: Any, gpu: SceneGpu, size: tuple[int, int], layer: int) -> None:
+    def __init__(
+        self,
+        ctx: Any,
+        gpu: SceneGpu,
+        size: tuple[int, int],
+        layer: int,
+        wait: Callable[[], None],
+    ) -> None:
         self.ctx = ctx
+        self._wait = wait
         self.gpu = gpu
         self.size = size
         self.layer = layer
@@ -137,6 +146,7 @@ class IlluminanceMap:
         # the triangles in front, their grown copies behind: padding fills only what no
         # triangle covers
         prog["u_depth"].value = 0.0
+        self._wait()
         vao.render(first=self._first, vertices=self._count)
         prog["u_depth"].value = 0.5
         grown.render()
@@ -173,6 +183,7 @@ class IlluminanceMap:
         held = tuple((i, self._maps[i][0]) for i in sorted(self._maps))
         baked_key = None if baked is None else baked[0]
         if (held, baked_key) != self._sum_ids:
+            self._wait()
             # lights that only joined are added to the sum as it is; anything else (a light
             # left, the baked gains changed) sums everything again
             kept = tuple((i, k) for i, k in held if i not in added)
@@ -181,6 +192,7 @@ class IlluminanceMap:
             else:
                 self._add_to_sum([tex for _, tex, _ in self._maps.values()], baked, clear=True)
             self._sum_ids = (held, baked_key)
+            self._wait()  # the frame's passes sample the sum
         return self.sum
 
     def _add_to_sum(
