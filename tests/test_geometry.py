@@ -151,3 +151,19 @@ def test_look_at_points_optical_axis_at_target_with_image_up_along_world_up() ->
     np.testing.assert_allclose(r[:, 1], [0, 0, -1], atol=1e-12)  # image y (down) = −Z
     with pytest.raises(InputError, match="parallel"):
         look_at([0, 0, 0], [0, 0, 5])
+
+
+def test_light_frame_of_a_tuple_aim_is_computed_once_and_never_shared() -> None:
+    from andon.engine.geometry import photometric_frame
+
+    aim = (0.3, -0.2, -0.9)
+    first = photometric_frame(aim, 15.0)
+    exact = photometric_frame(np.array(aim), 15.0)  # arrays take the uncached path
+    np.testing.assert_array_equal(first, exact)
+    np.testing.assert_allclose(first.T @ first, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(first[:, 2], np.array(aim) / np.linalg.norm(aim), atol=1e-12)
+    first[:] = 0.0  # a caller's change stays its own
+    np.testing.assert_array_equal(photometric_frame(aim, 15.0), exact)
+    for bad in ((0.0, 0.0, 0.0), (float("nan"), 0.0, 1.0)):
+        with pytest.raises(InputError):
+            photometric_frame(bad)

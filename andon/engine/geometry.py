@@ -7,6 +7,7 @@ unit quaternion [w, x, y, z]. Angles are degrees at interfaces and radians insid
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -320,6 +321,24 @@ def photometric_frame(axis: ArrayLike, roll_deg: float = 0.0) -> F64:
     `roll_deg` turns ψ = 0 about the axis by that many degrees (counter-clockwise in the same
     sense), to aim a luminaire that is not round.
     """
+    if isinstance(axis, tuple):
+        try:
+            key = (tuple(float(a) for a in axis), float(roll_deg))
+        except (TypeError, ValueError):
+            key = None
+        if key is not None:
+            # lights carry their aim as tuples and the engine asks for it several times a
+            # frame: the frame of each aim is worked out once (and copied out)
+            return _cached_frame(*key).copy()
+    return _frame(axis, roll_deg)
+
+
+@functools.lru_cache(maxsize=256)
+def _cached_frame(axis: tuple[float, ...], roll_deg: float) -> F64:
+    return _frame(axis, roll_deg)
+
+
+def _frame(axis: ArrayLike, roll_deg: float) -> F64:
     z = _finite_vector(axis, 3, "axis")
     n = float(np.linalg.norm(z))
     if n == 0.0:

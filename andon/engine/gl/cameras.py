@@ -34,6 +34,14 @@ class Camera:
     forward: NDArray[np.float64]
     near: float
     far: float
+    # the matrices as the shaders take them (float32, column-major), made once per frame
+    # rather than once per draw
+    clip_from_anchor_f32: bytes
+    clip_from_origin_f32: bytes
+
+
+def _gl_matrix(m: NDArray[np.float64]) -> bytes:
+    return m.T.astype(np.float32).tobytes()
 
 
 # the near plane is never set further than this (m): 24-bit depth then resolves 0.03 mm at
@@ -137,17 +145,20 @@ def frame_cameras(
         view[:3, :3] = r.T
         view[:3, 3] = -r.T @ eye_rel
         clip_from_origin = gl_projection(v.intrinsics, near, far) @ view
+        clip_from_anchor = clip_from_origin @ translate
         out.append(
             Camera(
                 view=v,
                 origin=origin,
                 clip_from_origin=clip_from_origin,
-                clip_from_anchor=clip_from_origin @ translate,
+                clip_from_anchor=clip_from_anchor,
                 anchor_rel=anchor_rel,
                 eye_rel=eye_rel,
                 forward=r[:, 2],
                 near=near,
                 far=far,
+                clip_from_anchor_f32=_gl_matrix(clip_from_anchor),
+                clip_from_origin_f32=_gl_matrix(clip_from_origin),
             )
         )
     return out
@@ -155,7 +166,7 @@ def frame_cameras(
 
 def geometry_uniforms(prog: Any, cam: Camera) -> None:
     """The clip transform of anchor-relative vertices (and the anchor's offset, if used)."""
-    prog["u_clip_from_anchor"].write(cam.clip_from_anchor.T.astype(np.float32).tobytes())
+    prog["u_clip_from_anchor"].write(cam.clip_from_anchor_f32)
     if "u_anchor_to_origin" in members(prog):
         prog["u_anchor_to_origin"].value = tuple(cam.anchor_rel.astype(np.float32))
 
@@ -173,7 +184,7 @@ def draw_shells(
             continue
         centre = np.asarray(light.position, dtype=np.float64) - cam.origin
         prog["u_sphere"].value = (*centre.astype(np.float32), light.shell_radius)
-        prog["u_clip_from_origin"].write(cam.clip_from_origin.T.astype(np.float32).tobytes())
+        prog["u_clip_from_origin"].write(cam.clip_from_origin_f32)
         prog["u_eye"].value = tuple(cam.eye_rel.astype(np.float32))
         prog["u_forward"].value = tuple(cam.forward.astype(np.float32))
         prog["u_depth"].value = (cam.near, cam.far)

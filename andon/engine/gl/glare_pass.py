@@ -5,6 +5,7 @@ to the relit frame with the state's strength."""
 
 from __future__ import annotations
 
+import functools
 import math
 from collections.abc import Callable
 from typing import Any
@@ -31,6 +32,13 @@ def glare_plan(
     level_sigma = sigma_px / 2**k
     taps = 1 if level_sigma <= 0 else max(1, math.ceil(4.0 * level_sigma) + 1)
     return k, level_sigma, taps
+
+
+@functools.lru_cache(maxsize=64)
+def _weights(sigma: float, taps: int) -> bytes:
+    """The blur's weights at offsets 0..taps-1 as the shader takes them (float32): the same
+    σ frame after frame."""
+    return gaussian_weights(sigma, np.arange(taps, dtype=np.float64)).astype(np.float32).tobytes()
 
 
 class GlarePass:
@@ -134,13 +142,12 @@ class GlarePass:
                 continue
             taps = max(1, math.ceil(4.0 * s) + 1)
             prog, vao = self._program("blur", taps)
-            weights = gaussian_weights(s, np.arange(taps, dtype=np.float64)).astype(np.float32)
             tex, fbo = self._target(cw, ch, axis)
             src.use(0)
             self._nearest.use(0)
             prog["u_source"].value = 0
             prog["u_direction"].value = (1.0, 0.0) if axis == 0 else (0.0, 1.0)
-            prog["u_weights"].write(weights.tobytes())
+            prog["u_weights"].write(_weights(s, taps))
             prog["u_eye_width"].value = ew
             fbo.use()
             fbo.viewport = (0, 0, cw, ch)

@@ -50,6 +50,7 @@ CUBE_FACES = (
     ((0, 0, 1), (1, 0, 0), (0, 1, 0)),
     ((0, 0, -1), (1, 0, 0), (0, -1, 0)),
 )
+_CUBE_AXES = np.array(CUBE_FACES, dtype=np.float64)  # (face, forward|right|up, 3)
 SHADOW_SPOT, SHADOW_CUBE, SHADOW_PARABOLOID = 1, 2, 3
 # near plane of perspective tiles over their far distance: window depth then resolves
 # far · (far / near) / 2^24 ≈ 6e-5 · far at the far plane (a 512² cube face's texel there is
@@ -68,16 +69,17 @@ def visible_faces(
     """The cube faces (CUBE_FACES order) of a light at `light_position` that can hold a point
     inside one of `frusta` ((8, 3) corners each, world metres): a face is left out only when
     every corner of every frustum lies outside one of its four side planes."""
-    faces = set()
-    for k, (f, r, u) in enumerate(CUBE_FACES):
-        fw, rt, up = np.array(f, float), np.array(r, float), np.array(u, float)
-        for corners in frusta:
-            v = corners - light_position
-            reach = (1.0 + FACE_MARGIN) * (v @ fw)
-            if all(((sign * (v @ axis)) <= reach).any() for axis in (rt, up) for sign in (1, -1)):
-                faces.add(k)
-                break
-    return faces
+    if not frusta:
+        return set()
+    v = np.stack(frusta) - light_position  # (n, 8, 3)
+    reach = (1.0 + FACE_MARGIN) * (v @ _CUBE_AXES[:, 0].T)  # (n, 8, face)
+    side = v @ _CUBE_AXES[:, 1:].reshape(12, 3).T  # (n, 8, face · (right, up))
+    side = side.reshape(*side.shape[:2], 6, 2)
+    # per frustum and face: some corner within each of the four side planes
+    inside = np.stack(
+        [(sign * side[..., j] <= reach).any(axis=1) for j in (0, 1) for sign in (1.0, -1.0)]
+    ).all(axis=0)  # (n, face)
+    return {int(k) for k in np.flatnonzero(inside.any(axis=0))}
 
 
 @dataclass(frozen=True)
@@ -145,6 +147,7 @@ class ShadowAtlas:
         self.gpu = gpu
         self.settings = settings
         self.res = settings.shadow_resolution
+        self._box_corners = box_corners(*gpu.bbox)  # the scene's: every tile's far plane
         self.texture: Any = None
         self.fbo: Any = None
         # tiles at the moving resolution live in a texture of their own with the atlas's
@@ -326,7 +329,7 @@ class ShadowAtlas:
         return ShadowSlot(first_tile, kind, far, 1.0, resolution, near, moving)
 
     def _far(self, lp: NDArray[np.float64]) -> float:
-        corners = box_corners(*self.gpu.bbox)
+        corners = self._box_corners
         return float(np.linalg.norm(corners - lp, axis=1).max()) * 1.01 + 1e-6
 
     def _render(
