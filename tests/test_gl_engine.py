@@ -657,6 +657,39 @@ def test_forward_and_deferred_paths_agree_on_every_pixel(gl: GlContext, tmp_path
                 assert agree.interior_max <= 1, agree
 
 
+def test_frames_served_from_the_maps_skip_the_pre_pass_and_match_it(
+    gl: GlContext, tmp_path: Path
+) -> None:
+    """Once every light is in the illuminance maps, the forward path shades in one pass
+    (less-or-equal, depth written, the reverse order): the same pixels as with the depth
+    pre-pass, ties included — on the demo (table and power materials, the ball over the
+    table, the shoji lattice 1 cm in front of its paper, glare), both eyes; frames with
+    per-pixel lights keep the pre-pass."""
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    ref = ReferenceRelighter(bundle)
+    rig = bundle.scene.rig("hmd")
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.5)
+    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
+    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    state = demo_state(1.0)
+    one = GlEngine(bundle, context=gl)
+    two = GlEngine(bundle, GpuSettings(depth_prepass="always"), context=gl)
+    with one, two:
+        prepassed = []
+        for k in range(8):  # the lights enter the maps one a frame
+            s = state.model_copy(update={"version": k})
+            a, b = one.relight(views, s), two.relight(views, s)
+            prepassed.append(one.stats.depth_prepass)
+            assert two.stats.depth_prepass
+            for x, y in zip(a, b, strict=True):
+                np.testing.assert_array_equal(x, y)
+        assert prepassed[0] and not prepassed[-1], prepassed
+        assert one.stats.lights_cached == one.stats.lights_used == 3
+        assert one.stats.glare
+
+
 def test_forward_frames_make_no_gbuffer_until_asked(
     gl: GlContext, make_bundle: BundleMaker
 ) -> None:

@@ -49,6 +49,7 @@ FULL_ROWS = (
     Row("default, every light moving", {}, moving=True),
     Row("dE per pixel (no illuminance map), still", {"illum_map": False}),
     Row("deferred G-buffer pass instead of forward, still", {"forward": False}),
+    Row("depth pre-pass in every frame, still", {"depth_prepass": "always"}),
     Row("deferred G-buffer pass instead of forward, moving", {"forward": False}, moving=True),
     Row("illuminance map 512", {"illum_map_resolution": 512}),
     Row("illuminance map 2048", {"illum_map_resolution": 2048}),

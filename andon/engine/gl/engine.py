@@ -182,6 +182,7 @@ class FrameStats:
     lights_cached: int = 0
     illum_map_renders: int = 0
     baked_folded: bool = False  # the baked lightmaps are in the illuminance map's sum
+    depth_prepass: bool = False  # the forward path drew a depth pre-pass
     shadow_tiles_rendered: int = 0
     glare: bool = False
     variant: dict[str, Any] = field(default_factory=dict)
@@ -653,7 +654,13 @@ class GlEngine:
                 )
             self.forward.hold(len(cameras))
             programs = self.forward.programs(defines, masks)
-            self.forward.depth_prepass(cameras, t["depth_fbo"], w, h)
+            # the pre-pass pays where fragments evaluate lights (a hidden one shaded costs
+            # more than drawing the triangles twice); surfaces and CG objects that read only
+            # the illuminance maps shade in one pass (GpuSettings.depth_prepass)
+            per_pixel_cg = bool(defines["N_CG"]) and not defines["CACHED_CG"] and bool(lights)
+            prepass = self.settings.depth_prepass == "always" or bool(live) or per_pixel_cg
+            stats.depth_prepass = prepass
+            self.forward.depth_prepass(cameras, t["depth_fbo"], w, h, surfaces=prepass)
             t3 = self._sync()
             uniforms = self._frame_uniforms(
                 t, state, slot_lights, lights, origin, shadow_slots, cached, folded is not None
@@ -690,6 +697,7 @@ class GlEngine:
                 h,
                 glare=glare,
                 relit_rects=inner if glare else None,
+                prepassed=prepass,
             )
             t4 = self._sync()
             if glare:

@@ -243,11 +243,19 @@ class ForwardPath:
         )
 
     def depth_prepass(
-        self, cameras: Sequence[Camera], fbo: Any, w: int, h: int, alpha: float = 0.0
+        self,
+        cameras: Sequence[Camera],
+        fbo: Any,
+        w: int,
+        h: int,
+        alpha: float = 0.0,
+        surfaces: bool = True,
     ) -> None:
         """Depth of the nearest surface or CG object per pixel of `fbo`, views of `w`×`h`
         side by side (shells write their own depth in the first shading pass: they are
-        small); colour targets of `fbo` are cleared to (0, 0, 0, `alpha`)."""
+        small); colour targets of `fbo` are cleared to (0, 0, 0, `alpha`). `surfaces`
+        False: the depth is only cleared, for a shading pass that finds it itself
+        (`shade(prepassed=False)`)."""
         ctx = self.ctx
         fbo.depth_mask = True
         fbo.use()
@@ -257,6 +265,8 @@ class ForwardPath:
         ctx.depth_func = "<"
         ctx.disable(ctx.CULL_FACE)
         self._cull(cameras)
+        if not surfaces:
+            return
         prog, vao = self._program("depth.glsl", {})
         for i, cam in enumerate(cameras):
             fbo.viewport = (i * w, 0, w, h)
@@ -288,6 +298,7 @@ class ForwardPath:
         h: int,
         glare: bool = False,
         relit_rects: Sequence[Rect | None] | None = None,
+        prepassed: bool = True,
     ) -> None:
         """Shade every visible pixel after the depth pre-pass; the shells add their own
         depth. `fbo`: the 8-bit frame, or in a `glare` frame its glare framebuffer (8-bit
@@ -295,14 +306,20 @@ class ForwardPath:
         choose the targets: the surfaces write the first two, the shells all three (a
         software rasteriser finishes its scene whenever the framebuffer changes).
         `relit_rects`: each view's rectangle (None: none) outside which no unclipped code
-        is read (the glare's inner rectangles): the surfaces write them only there."""
+        is read (the glare's inner rectangles): the surfaces write them only there.
+        `prepassed` False (no pre-pass drew the surfaces' depth): the surfaces test
+        less-or-equal and write their depth, so the nearest fragment is the one kept and,
+        drawn in the reverse order, ties go to the same triangle as with the pre-pass's
+        equality test — a hidden fragment drawn before what hides it is shaded too."""
         ctx = self.ctx
         for prog in programs.all():
             if "u_output_scale" in members(prog):  # not the reduced-resolution pass's
                 prog["u_output_scale"].value = 1.0 / 255.0
+        # with a pre-pass: only the stored nearest depth passes, and it stays as it is
+        test, write = ("==", False) if prepassed else ("<=", True)
         ctx.enable(ctx.DEPTH_TEST)
-        ctx.depth_func = "=="
-        fbo.depth_mask = False
+        ctx.depth_func = test
+        fbo.depth_mask = write
         fbo.use()
         draws = [*programs.reversed_groups, (*programs.background, -1)]
         if glare:
@@ -316,8 +333,8 @@ class ForwardPath:
                 ctx.polygon_offset = (0.0, -RELIT_DEPTH_STEPS)
                 self._draw_groups(draws, cameras, fbo, w, h, relit_rects)
                 ctx.polygon_offset = (0.0, 0.0)
-                fbo.depth_mask = False
-                ctx.depth_func = "=="
+                fbo.depth_mask = write
+                ctx.depth_func = test
                 fbo.color_mask = _ONLY_FINAL
         self._draw_groups(draws, cameras, fbo, w, h)
         if glare:

@@ -49,6 +49,11 @@ class GpuSettings:
     cg_map: bool = True  # ... on CG objects too, from a chart per triangle (illum_map.py)
     cg_map_texel: float = 0.004  # m per texel of the CG objects' charts
     forward: bool = True  # shade while rasterising (depth pre-pass) instead of a G-buffer pass
+    # forward path: "auto" draws the depth pre-pass only in frames with per-pixel lights,
+    # where a hidden fragment shaded costs more than drawing the triangles twice; frames
+    # served from the illuminance maps shade in one pass, nearest fragment last drawn at
+    # ties ("always": the pre-pass in every frame; docs/engine.md)
+    depth_prepass: str = "auto"
     # forward path: the per-pixel (moving) lights' ΔE worked out at 1/live_scale of the
     # frame's resolution in each direction, interpolated per pixel within its own plane (1: at
     # every pixel, exact; 2: a quarter of the pixels, shadow and cone edges blurred,
@@ -65,6 +70,7 @@ class GpuSettings:
         for name, allowed in (
             ("shadow_kind", ("cube", "paraboloid")),
             ("shadow_filter", ("linear", "nearest")),
+            ("depth_prepass", ("auto", "always")),
         ):
             if getattr(self, name) not in allowed:
                 raise ValueError(
