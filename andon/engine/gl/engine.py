@@ -144,8 +144,8 @@ def _ies_curve(phot: Any) -> str | None:
 
 def _upload(texture: Any, views: Sequence[View], staging: NDArray[np.uint8]) -> None:
     """Write the views' RGB images side by side into the RGBA `texture`, through `staging`,
-    an (h, n·w, 4) uint8 host buffer kept with the texture: fresh arrays of a frame's size
-    each frame cost more in page faults than the conversion itself (≈ 2 ms a stereo frame)."""
+    an (h, n·w, 4) uint8 host buffer kept with the texture (fresh frame-sized arrays every
+    frame would cost page faults and copies)."""
     w = views[0].intrinsics.width
     for i, v in enumerate(views):
         part = staging[:, i * w : (i + 1) * w]
