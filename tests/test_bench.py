@@ -35,6 +35,11 @@ def test_bench_quick_writes_json_table_and_plot(tmp_path: Path) -> None:
         assert len(r["passes"]) == 2
         assert r["ms_median"] == min(p["ms_median"] for p in r["passes"])
         assert 0.0 <= r["within_1"] <= 1.0 and r["psnr_db"] > 20.0
+        # a setting's second pass alternates with the default's: its ratio to the default
+        if r["config"].startswith("default"):
+            assert r["over_default"] is None
+        else:
+            assert r["over_default"] > 0.0
     # the still default is served from the illuminance map, the moving one per pixel: the
     # map's texels show in the error, but both stay close to the reference
     assert all(r["within_1"] > 0.8 for r in rows)
@@ -44,5 +49,6 @@ def test_bench_quick_writes_json_table_and_plot(tmp_path: Path) -> None:
     assert json.loads((out / "bench.json").read_text())["rows"] == rows
     table = (out / "bench.md").read_text()
     assert "| default (lights still) | 96×72 |" in table and "null pipeline" in table
+    assert "| × default |" in table
     assert "calibration: Python loop" in table
     assert (out / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

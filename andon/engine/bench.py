@@ -30,6 +30,7 @@ from andon.engine.lighting import LightingState
 from andon.engine.reference import ReferenceRelighter, View
 
 BENCH_TIME = 1.0  # seconds along the demo's camera path
+PAIRED_BLOCK = 5  # frames a setting and the default take in turns in a paired pass
 
 
 @dataclass(frozen=True)
@@ -233,11 +234,22 @@ class Bench:
                     done += 1
                     self.progress(done / total)
                 # a second timing pass in reverse order: load from the machine's neighbours
-                # only ever adds time, and a burst of it falls on other rows in each pass
+                # only ever adds time, and a burst of it falls on other rows in each pass.
+                # A setting's pass alternates with the default's on the same frames, so
+                # its ratio to the default holds however the machine's speed drifts.
                 for row, result in reversed(list(zip(rows, results, strict=True))):
                     settings = replace(GpuSettings(), **row.overrides)
                     with GlEngine(bundle, settings, context=gl) as engine:
-                        _add_pass(result, self._time(self._frame(engine, row, views, state)))
+                        mine = self._frame(engine, row, views, state)
+                        if row.overrides:
+                            with GlEngine(bundle, context=gl) as default:
+                                theirs = self._frame(default, row, views, state)
+                                times, base = self._paired(mine, theirs)
+                            result["over_default"] = float(np.median(times) / np.median(base))
+                        else:
+                            times = self._time(mine)
+                            result["over_default"] = None  # the default itself
+                        _add_pass(result, times)
                     done += 1
                     self.progress(done / total)
                 out["rows"] += results
@@ -305,6 +317,31 @@ class Bench:
             t0 = time.perf_counter()
             frame(k)
             times.append((time.perf_counter() - t0) * 1e3)
+        return times
+
+    def _paired(
+        self, frame: Callable[[int], object], base: Callable[[int], object]
+    ) -> tuple[list[float], list[float]]:
+        """Times of `frame` and of `base` over the same frame numbers, in alternating
+        blocks of PAIRED_BLOCK frames (which goes first alternates too); the first frame of
+        each block, which pays for the switch between engines, is not counted."""
+        for k in range(self.warmup):
+            frame(k)
+            base(k)
+        times: tuple[list[float], list[float]] = ([], [])
+        k = self.warmup
+        block = 0
+        while len(times[0]) < self.frames:
+            order = (0, 1) if block % 2 == 0 else (1, 0)
+            for i in order:
+                run = (frame, base)[i]
+                for j in range(PAIRED_BLOCK):
+                    t0 = time.perf_counter()
+                    run(k + j)
+                    if j:
+                        times[i].append((time.perf_counter() - t0) * 1e3)
+            k += PAIRED_BLOCK
+            block += 1
         return times
 
     @staticmethod
@@ -395,15 +432,17 @@ def table(result: dict[str, Any]) -> str:
             "",
         ]
     lines += [
-        "| setting | resolution | ms median | ms p95 | stereo fps | × null | PSNR dB | within 1 |",
-        "|---|---|---:|---:|---:|---:|---:|---:|",
+        "| setting | resolution | ms median | ms p95 | stereo fps | × null | × default "
+        "| PSNR dB | within 1 |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for r in result["rows"]:
         w, h = r["resolution"]
         lines.append(
             f"| {r['config']} | {w}×{h} | {r['ms_median']:.1f} | {r['ms_p95']:.1f} | "
-            f"{r['fps_median']:.1f} | {r['relight_over_null']:.1f} | {r['psnr_db']:.1f} | "
-            f"{100 * r['within_1']:.2f} % |"
+            f"{r['fps_median']:.1f} | {r['relight_over_null']:.1f} | "
+            f"{'–' if r.get('over_default') is None else format(r['over_default'], '.2f')} | "
+            f"{r['psnr_db']:.1f} | {100 * r['within_1']:.2f} % |"
         )
     lines += [
         "",
