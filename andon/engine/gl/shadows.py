@@ -378,7 +378,7 @@ class ShadowAtlas:
             if k not in faces:
                 continue
             t = first_tile + k
-            cell = resolution if moving else self.res
+            cell = self.cell_size(slot)
             vp = ((t % self.cols) * cell, (t // self.cols) * cell, resolution, resolution)
             fbo.viewport = vp
             if not moving:
