@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+from andon.engine.bench import targets
+
 
 def test_bench_quick_writes_json_table_and_plot(tmp_path: Path) -> None:
     out = tmp_path / "bench"
@@ -52,3 +54,38 @@ def test_bench_quick_writes_json_table_and_plot(tmp_path: Path) -> None:
     assert "| × default |" in table
     assert "calibration: Python loop" in table
     assert (out / "bench.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # the targets are stated at 640×480 per eye: a run at another size judges none
+    assert result["targets"] == []
+
+
+def _row(config: str, size: list[int], fps: float, over_null: float) -> dict[str, object]:
+    return {
+        "config": config,
+        "resolution": size,
+        "fps_median": fps,
+        "relight_over_null": over_null,
+    }
+
+
+def test_targets_judge_the_default_rows_at_640x480_only() -> None:
+    result = {
+        "rows": [
+            _row("default (lights still)", [640, 480], 62.5, 2.5),
+            _row("default, every light moving", [640, 480], 29.4, 5.0),
+            _row("default (lights still)", [1280, 1024], 11.0, 5.0),
+            _row("default, every light moving", [1280, 1024], 100.0, 1.0),
+            _row("shadows 512", [640, 480], 200.0, 1.0),
+        ]
+    }
+    verdicts = {t["target"]: t for t in targets(result)}
+    assert len(verdicts) == 3
+    still = verdicts["lights still: at least 60 stereo fps"]
+    assert still["met"] and abs(still["value"] - 62.5) < 1e-9 and still["bound"] == 60.0
+    moving = verdicts["every light moving: at least 30 stereo fps"]
+    assert not moving["met"] and abs(moving["value"] - 29.4) < 1e-9
+    overhead = verdicts["lights still: relighting at most 2x the null pipeline"]
+    assert not overhead["met"] and overhead["value"] == 2.5 and overhead["unit"] == "x null"
+    assert all(t["resolution"] == [640, 480] for t in verdicts.values())
+    # exactly at the bound counts as met; a run without the moving row judges only the rest
+    result["rows"] = [_row("default (lights still)", [640, 480], 60.0, 2.0)]
+    assert [t["met"] for t in targets(result)] == [True, True]

@@ -98,6 +98,61 @@ QUICK_ROWS = (
 )
 
 
+@dataclass(frozen=True)
+class Target:
+    """A speed target of the product for a machine with no GPU (2 cores, llvmpipe), on the
+    demo scene at 640×480 per eye: a row's stereo frames per second at least `min_fps`, or
+    its time at most `max_over_null` times the null pipeline's."""
+
+    name: str
+    config: str
+    min_fps: float | None = None
+    max_over_null: float | None = None
+
+
+TARGET_RESOLUTION = (640, 480)
+TARGETS = (
+    Target("lights still: at least 60 stereo fps", "default (lights still)", min_fps=60.0),
+    Target("every light moving: at least 30 stereo fps", "default, every light moving", 30.0),
+    Target(
+        "lights still: relighting at most 2x the null pipeline",
+        "default (lights still)",
+        max_over_null=2.0,
+    ),
+)
+
+
+def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
+    """Each target of `TARGETS` against a run's rows at 640×480 (none where the run did not
+    measure that resolution): the measured value, the bound and whether it is met. The
+    targets are stated for a 2-core llvmpipe machine; elsewhere they are reported as is."""
+    rows = {r["config"]: r for r in result["rows"] if tuple(r["resolution"]) == TARGET_RESOLUTION}
+    verdicts = []
+    for t in TARGETS:
+        row = rows.get(t.config)
+        if row is None:
+            continue
+        if t.min_fps is not None:
+            value, bound, met = row["fps_median"], t.min_fps, row["fps_median"] >= t.min_fps
+            unit = "stereo fps"
+        else:
+            assert t.max_over_null is not None
+            value, bound = row["relight_over_null"], t.max_over_null
+            met, unit = value <= bound, "x null"
+        verdicts.append(
+            {
+                "target": t.name,
+                "config": t.config,
+                "resolution": list(TARGET_RESOLUTION),
+                "value": float(value),
+                "bound": bound,
+                "unit": unit,
+                "met": bool(met),
+            }
+        )
+    return verdicts
+
+
 def moving_state(base: LightingState, k: int) -> LightingState:
     """`base` with every light moved a little along a circle (frame k): a new state each
     frame, so shadow maps and the illuminance map must follow."""
@@ -259,6 +314,7 @@ class Bench:
         for row in out["rows"]:
             base = next(b for b in out["baselines"] if b["resolution"] == row["resolution"])
             row["relight_over_null"] = row["ms_median"] / max(base["null_ms_median"], 1e-9)
+        out["targets"] = targets(out)
         return out
 
     def _baselines(
@@ -459,6 +515,18 @@ def table(result: dict[str, Any]) -> str:
             f"| NumPy/OpenCV float32, no shadows | {w}×{h} | {b['numpy_ms_median']:.1f} | "
             f"{b['numpy_psnr_db']:.1f} | {100 * b['numpy_within_1']:.2f} % |"
         )
+    if result.get("targets"):
+        lines += [
+            "",
+            "Targets (2 cores, llvmpipe, 640×480 per eye; the medians of the rows above)",
+            "",
+            "| target | measured | met |",
+            "|---|---:|---|",
+        ]
+        for t in result["targets"]:
+            lines.append(
+                f"| {t['target']} | {t['value']:.1f} {t['unit']} | {'yes' if t['met'] else 'no'} |"
+            )
     stage_names = ("upload", "shadows", "gbuffer", "lighting", "glare", "readback")
     lines += [
         "",
