@@ -16,6 +16,8 @@ from andon.engine.agreement import compare
 from andon.engine.bundle import load_bundle
 from andon.engine.geometry import Intrinsics, Pose, look_at
 from andon.engine.gl import GlContext, GlEngine, GpuSettings
+from andon.engine.gl.glare_pass import glare_plan
+from andon.engine.glare import sigma_pixels
 from andon.engine.lighting import (
     BakedLightState,
     Emitter,
@@ -108,6 +110,8 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
                 gl.ctx, "forward.glsl", dict(defines, LAYER=1, ONLY_TABLES=True)
             ).release()
         build_program(gl.ctx, "shell.glsl", dict(defines, FORWARD=True, **slots)).release()
+        shell = dict(defines, FORWARD=True, GLARE_LAYER=True, **slots)
+        build_program(gl.ctx, "shell.glsl", shell).release()
         build_program(gl.ctx, "background.glsl", defines).release()
     build_program(
         gl.ctx, "relight.glsl", dict(base, N_LIGHTS=0, N_LIVE=0, N_CG=0, N_BAKED=0, N_CACHED=0)
@@ -115,7 +119,8 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
     for name in ("gbuffer.glsl", "shell.glsl", "depth.glsl", "copy.glsl"):
         build_program(gl.ctx, name).release()
     for levels in (1, 2, 3):
-        build_program(gl.ctx, "downsample.glsl", {"LEVELS": levels}).release()
+        for views in (1, 2):
+            build_program(gl.ctx, "downsample.glsl", {"LEVELS": levels, "VIEWS": views}).release()
     build_program(gl.ctx, "shadow.glsl", {"PARABOLOID": True}).release()
     build_program(gl.ctx, "shadow.glsl").release()
     build_program(gl.ctx, "glare.glsl", {"TAPS": 5}).release()
@@ -268,25 +273,68 @@ def test_emitter_shell_and_glare_agree(gl: GlContext, make_bundle: BundleMaker) 
                 assert a.within_1 >= 0.99 and a.max_diff <= 6, a  # type: ignore[attr-defined]
 
 
+@pytest.mark.parametrize("max_sigma", [30.0, 1.0])
+def test_glare_layer_left_by_earlier_frames_reads_as_zero(
+    gl: GlContext, make_bundle: BundleMaker, max_sigma: float
+) -> None:
+    """Each frame clears the glare layer only where its own shells can be (downsampled:
+    their rectangle; at full resolution: all the blur reads), the rest is read as zero: a
+    frame after others whose emitter stood elsewhere in view equals that frame from a fresh
+    engine, pixel for pixel — with the GL's texture barrier and with the wait instead."""
+    mats = [linear_material("m"), linear_material("bg"), linear_material("emitter", 0.02)]
+    scene = make_bundle({"floor.ply": plane(6.0)}, materials=mats)
+    bundle = load_bundle(scene)
+    views = [View(np.full((INTR.height, INTR.width, 3), 90, np.uint8), INTR, DOWN)]
+
+    def state(x: float) -> LightingState:
+        emitter = Emitter(
+            id="e", position=(x, 0.1, 0.8), intensity=20.0, shell_radius=0.15, shadows=False
+        )
+        return LightingState(lights=(emitter,), glare=Glare(sigma=1.5, strength=0.7))
+
+    settings = GpuSettings(glare_max_sigma=max_sigma)
+    levels, _, _ = glare_plan(sigma_pixels(1.5, INTR)[0], INTR.width, INTR.height, max_sigma)
+    assert (levels > 0) == (max_sigma < 30.0)
+    assert gl.has_texture_barrier  # OpenGL 4.5: llvmpipe, and every current GPU driver
+    with GlEngine(bundle, settings, context=gl) as fresh:
+        want = fresh.relight(views, state(0.1))
+    for barrier in (True, False):
+        with GlEngine(bundle, settings, context=gl) as engine:
+            if not barrier:
+                engine.glare._barrier = gl.wait
+            for x in (-0.3, 0.35, -0.05):  # the shell elsewhere, then overlapping it
+                engine.relight(views, state(x))
+            got = engine.relight(views, state(0.1))
+        assert engine.stats.glare
+        np.testing.assert_array_equal(got[0], want[0])
+
+
 @pytest.mark.parametrize("levels", [1, 2, 3])
 def test_glare_downsampling_is_the_mean_of_each_block(gl: GlContext, levels: int) -> None:
-    """One pass of filtered fetches averages each 2^k × 2^k block exactly (float32)."""
+    """One pass of filtered fetches averages each 2^k × 2^k block exactly (float32), and
+    blocks outside each view's lit rectangle (what the frame's shells may have written)
+    come out zero whatever the layer holds there."""
     from andon.engine.gl.shaders import build_program
 
     ctx = gl.ctx
     rng = np.random.default_rng(7)
-    w, h = 48, 40
+    w, h = 48, 40  # two views of 24 × 40
     layer = (rng.random((h, w, 4)) * 255.0).astype(np.float32)
     src = ctx.texture((w, h), 4, layer.tobytes(), dtype="f4")
     src.filter = (ctx.LINEAR, ctx.LINEAR)
     n = 2**levels
     dst = ctx.texture((w // n, h // n), 4, dtype="f4")
     fbo = ctx.framebuffer([dst])
-    prog = build_program(ctx, "downsample.glsl", {"LEVELS": levels})
+    prog = build_program(ctx, "downsample.glsl", {"LEVELS": levels, "VIEWS": 2})
     vao = ctx.vertex_array(prog, [])
+    ew = 24 // n
+    # view 0: the whole view; view 1: low-resolution texels x 1..ew-2, y 1..2 (of its own)
+    lit = np.array([[0, 0, ew, h // n], [ew + 1, 1, 2 * ew - 1, 3]], dtype=np.float32)
     try:
         src.use(0)
         prog["u_source"].value = 0
+        prog["u_eye_width"].value = ew
+        prog["u_lit"].write(lit.tobytes())
         fbo.use()
         fbo.viewport = (0, 0, w // n, h // n)
         vao.render(vertices=3)
@@ -296,7 +344,13 @@ def test_glare_downsampling_is_the_mean_of_each_block(gl: GlContext, levels: int
         for obj in (vao, prog, fbo, dst, src):
             obj.release()
     blocks = layer[: h // n * n, : w // n * n, :3].reshape(h // n, n, w // n, n, 3)
-    np.testing.assert_allclose(got, blocks.mean(axis=(1, 3)), rtol=0, atol=1e-3)
+    want = blocks.mean(axis=(1, 3))
+    inside = np.zeros(want.shape[:2], dtype=bool)
+    inside[:, :ew] = True
+    inside[1:3, ew + 1 : 2 * ew - 1] = True
+    want[~inside] = 0.0
+    assert want[inside].min() > 0.0  # the layer is non-zero everywhere: the mask shows
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-3)
 
 
 def test_ies_light_and_baked_lightmap_agree(

@@ -27,10 +27,11 @@ REQUIRED_GL = 330
 
 
 @functools.cache
-def _unlocked_finish(backend: str) -> Callable[[], None] | None:
-    """glFinish of the calling thread's current context, looked up through EGL (the entry
-    point dispatches per thread, so one lookup serves every context) and called through
-    ctypes, which releases the interpreter lock for the call; None where it cannot be."""
+def _gl_entry(backend: str, *names: str) -> Callable[[], None] | None:
+    """The first of the GL entry points `names` (each taking no argument) of the calling
+    thread's current context, looked up through EGL (an entry point dispatches per thread,
+    so one lookup serves every context) and called through ctypes, which releases the
+    interpreter lock for the call; None where none can be."""
     if backend != "egl":
         return None
     try:
@@ -40,8 +41,11 @@ def _unlocked_finish(backend: str) -> Callable[[], None] | None:
         return None
     lookup.restype = ctypes.c_void_p
     lookup.argtypes = [ctypes.c_char_p]
-    address = lookup(b"glFinish")
-    return ctypes.CFUNCTYPE(None)(address) if address else None
+    for name in names:
+        address = lookup(name.encode())
+        if address:
+            return ctypes.CFUNCTYPE(None)(address)
+    return None
 
 
 class GlError(RuntimeError):
@@ -90,7 +94,13 @@ class GlContext:
                 f"libgl1 libgl1-mesa-dri)"
             ) from None
         self.ctx.gc_mode = "context_gc"
-        self._finish = _unlocked_finish(backend)
+        self._finish = _gl_entry(backend, "glFinish")
+        # OpenGL 4.5 core, or the extensions it came from; EGL returns addresses for names
+        # a context lacks, so the version and extension list decide
+        names = ["glTextureBarrier"] if self.ctx.version_code >= 450 else []
+        if "GL_NV_texture_barrier" in self.ctx.extensions:
+            names.append("glTextureBarrierNV")
+        self._barrier = _gl_entry(backend, *names) if names else None
         # A framebuffer that outlives every engine: bound before an engine releases its own,
         # since moderngl re-binds the last framebuffer after creating one, and re-binding a
         # deleted one is GL_INVALID_OPERATION.
@@ -112,6 +122,23 @@ class GlContext:
             self._finish()
         else:
             self.ctx.finish()
+
+    @property
+    def has_texture_barrier(self) -> bool:
+        """Whether `texture_barrier()` is the GL's own (OpenGL 4.5 or NV_texture_barrier)."""
+        return self._barrier is not None
+
+    def texture_barrier(self) -> None:
+        """Make what was drawn so far visible to texture fetches of later draws, so that a
+        draw may read the pixels of a texture it renders to, each once, in the fragment
+        that writes it (OpenGL 4.5, 9.3.1). Without the GL's own barrier (a 3.3–4.4 driver
+        without the NV extension, which the common ones have): waits for the GL to finish,
+        enough for llvmpipe, which renders into a texture's own memory. Owner thread only."""
+        self.check_thread()
+        if self._barrier is not None:
+            self._barrier()
+        else:
+            self.wait()
 
     @property
     def info(self) -> GlInfo:

@@ -222,7 +222,7 @@ class GlEngine:
         self.scene = bundle.scene
         self.gpu = SceneGpu(self.ctx, bundle, self.settings)
         self.shadows = ShadowAtlas(self.ctx, self.gpu, self.settings)
-        self.glare = GlarePass(self.ctx, self.settings, self.gl.wait)
+        self.glare = GlarePass(self.ctx, self.settings, self.gl.wait, self.gl.texture_barrier)
         self.forward = ForwardPath(
             self.ctx,
             self.gpu,
@@ -293,27 +293,22 @@ class GlEngine:
             # host memory the frames are uploaded and read back through (_upload)
             t["staging"] = np.empty((height, width, 4), dtype=np.uint8)
             t["depth"] = ctx.depth_renderbuffer(size)  # the G-buffer's (_gbuffer_targets) too
-            t["final"] = ctx.renderbuffer(size, 4, dtype="f1")
+            # a texture: the glare's composite reads the pixels it adds to
+            t["final"] = ctx.texture(size, 4, dtype="f1")
+            t["final"].filter = (ctx.NEAREST, ctx.NEAREST)
             forward = self.settings.forward
             t["depth_fbo"] = ctx.framebuffer(depth_attachment=t["depth"])
             if glare:
                 dtype = "f2" if self.settings.half_float else "f4"
-                # 16-bit normalised: every pixel of a glare frame writes it (relit.glsl)
-                t["relit"] = ctx.texture(size, 4, dtype="nu2")
                 t["layer"] = ctx.texture(size, 4, dtype=dtype)
-                t["relit"].filter = (ctx.NEAREST, ctx.NEAREST)
                 # the glare's downsampling averages 2×2 texels in one filtered fetch
                 t["layer"].filter = (ctx.LINEAR, ctx.LINEAR)
                 t["layer"].repeat_x = t["layer"].repeat_y = False
-                # the composite writes the 8-bit frame while it reads `relit`: its own fbo
-                t["composite_fbo"] = ctx.framebuffer([t["final"]])
                 if forward:
                     # the whole shading pass, its colour masks choosing the targets
-                    t["glare_fbo"] = ctx.framebuffer(
-                        [t["final"], t["relit"], t["layer"]], t["depth"]
-                    )
+                    t["glare_fbo"] = ctx.framebuffer([t["final"], t["layer"]], t["depth"])
                 else:
-                    t["relit_fbo"] = ctx.framebuffer([t["relit"], t["layer"]])
+                    t["shade_fbo"] = ctx.framebuffer([t["final"], t["layer"]])
             t["final_fbo"] = ctx.framebuffer([t["final"]], t["depth"] if forward else None)
             self._targets[key] = t
         return self._targets[key]
@@ -684,8 +679,8 @@ class GlEngine:
             sigma = sigma_pixels(state.glare.sigma, views[0].intrinsics)
             if glare:
                 # the shading pass writes the shells' codes into the cleared glare layer
-                inner, outer = self.forward.glare_rects(footprints, sigma, w, h)
-                self.forward.clear_layer(t["glare_fbo"], outer)
+                regions = self.forward.glare_rects(footprints, sigma, w, h)
+                self.forward.clear_layer(t["glare_fbo"], regions)
             if stats.shadow_tiles_rendered or defines["LIVE_REDUCED"]:
                 self.gl.wait()
             self.forward.shade(
@@ -696,12 +691,11 @@ class GlEngine:
                 w,
                 h,
                 glare=glare,
-                relit_rects=inner if glare else None,
                 prepassed=prepass,
             )
             t4 = self._sync()
             if glare:
-                self.forward.glare(inner, outer, t, sigma, state.glare.strength, w)
+                self.forward.glare(regions, t, sigma, state.glare.strength, w)
         else:
             self._render_gbuffer(cameras, slot_lights, t, w, h)
             t3 = self._sync()
@@ -715,7 +709,7 @@ class GlEngine:
             )
             inv = np.array([1.0 / v.exposure for v in views], dtype=np.float32)
             self._apply(prog, {"u_inv_exposure": inv.tobytes(), "u_eye_width": w})
-            target = t["relit_fbo"] if glare else t["final_fbo"]
+            target = t["shade_fbo"] if glare else t["final_fbo"]
             target.use()
             target.viewport = (0, 0, n * w, h)
             ctx.disable(ctx.DEPTH_TEST)
@@ -724,7 +718,7 @@ class GlEngine:
             if glare:
                 sx, sy = sigma_pixels(state.glare.sigma, views[0].intrinsics)
                 self.glare.run(
-                    t["relit"], t["layer"], w, (sx, sy), state.glare.strength, t["composite_fbo"]
+                    t["final"], t["layer"], w, (sx, sy), state.glare.strength, t["final_fbo"]
                 )
         t5 = self._sync()
         self.gl.wait()
@@ -852,13 +846,11 @@ class GlEngine:
                 "final_fbo",
                 "glare_fbo",
                 "depth_fbo",
-                "composite_fbo",
-                "relit_fbo",
+                "shade_fbo",
                 "gfbo",
                 "final",
                 "depth",
                 "captured",
-                "relit",
                 "layer",
             ):
                 if name in tgt:

@@ -30,22 +30,18 @@ from andon.engine.gl.cameras import (
     geometry_uniforms,
     grow_rect,
 )
-from andon.engine.gl.glare_pass import GlarePass
+from andon.engine.gl.glare_pass import GlarePass, Region
 from andon.engine.gl.reach import group_order
 from andon.engine.gl.scene_gpu import SceneGpu
 from andon.engine.gl.shaders import build_program, members
 
 Draw = tuple[Any, Any, int]  # program, vertex array, index of its run of triangles
 
-# colour masks of a glare frame's framebuffer (8-bit codes, unclipped codes, glare layer)
+# colour masks of a glare frame's framebuffer (8-bit codes, glare layer)
 _ON, _OFF = (True, True, True, True), (False, False, False, False)
-_FINAL_AND_RELIT = (_ON, _ON, _OFF)
-_ONLY_FINAL = (_ON, _OFF, _OFF)
-_ONLY_LAYER = (_OFF, _OFF, _ON)
-_ALL = (_ON, _ON, _ON)
-# window-depth steps (of 2⁻²⁴) by which the pixels given unclipped codes are moved nearer, so
-# that the frame's equality test then passes them by: more than one float32 step near 1
-RELIT_DEPTH_STEPS = 4.0
+_ONLY_FINAL = (_ON, _OFF)
+_ONLY_LAYER = (_OFF, _ON)
+_ALL = (_ON, _ON)
 
 
 @dataclass(frozen=True)
@@ -136,8 +132,7 @@ class ForwardPath:
         LIVE_REDUCED in `defines`: the surfaces read the per-pixel lights' ΔE from the
         reduced-resolution pass (`live_pass`), whose programs come with them."""
         base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
-        # a glare frame writes the unclipped codes beside the 8-bit ones (relit.glsl), its
-        # shells the glare layer too
+        # in a glare frame the shells write the glare layer too
         glare = bool(defines.get("GLARE"))
         self._arrange(masks)
         per_pixel = dict(base, LIVE_REDUCED=False)  # shells are lit from inside, per pixel
@@ -148,9 +143,9 @@ class ForwardPath:
                     "live.glsl", dict(per_pixel, LAYER=layer, LIVE_PASS=True)
                 )
         return ForwardPrograms(
-            self._groups(dict(base, RELIT_OUT=glare)),
-            self._program("shell.glsl", dict(per_pixel, FORWARD=True, RELIT_OUT=glare)),
-            self._background(base, glare),
+            self._groups(base),
+            self._program("shell.glsl", dict(per_pixel, FORWARD=True, GLARE_LAYER=glare)),
+            self._background(base),
             live,
         )
 
@@ -230,7 +225,7 @@ class ForwardPath:
             draws.append((prog, vao, run))
         return draws
 
-    def _background(self, base: dict[str, Any], relit_out: bool) -> tuple[Any, Any]:
+    def _background(self, base: dict[str, Any]) -> tuple[Any, Any]:
         return self._program(
             "background.glsl",
             {
@@ -238,7 +233,6 @@ class ForwardPath:
                 "HAS_TABLE": self.gpu.is_table_material(self.default_material),
                 "N_TABLE_ROWS": base["N_TABLE_ROWS"],
                 "LUT_SIZE": base["LUT_SIZE"],
-                "RELIT_OUT": relit_out,
             },
         )
 
@@ -297,16 +291,13 @@ class ForwardPath:
         w: int,
         h: int,
         glare: bool = False,
-        relit_rects: Sequence[Rect | None] | None = None,
         prepassed: bool = True,
     ) -> None:
         """Shade every visible pixel after the depth pre-pass; the shells add their own
         depth. `fbo`: the 8-bit frame, or in a `glare` frame its glare framebuffer (8-bit
-        codes, unclipped codes as relit.glsl keeps them, glare layer), whose colour masks
-        choose the targets: the surfaces write the first two, the shells all three (a
-        software rasteriser finishes its scene whenever the framebuffer changes).
-        `relit_rects`: each view's rectangle (None: none) outside which no unclipped code
-        is read (the glare's inner rectangles): the surfaces write them only there.
+        codes, glare layer), whose colour masks choose the targets: the surfaces write the
+        first, the shells both (a software rasteriser finishes its scene whenever the
+        framebuffer changes).
         `prepassed` False (no pre-pass drew the surfaces' depth): the surfaces test
         less-or-equal and write their depth, so the nearest fragment is the one kept and,
         drawn in the reverse order, ties go to the same triangle as with the pre-pass's
@@ -323,19 +314,7 @@ class ForwardPath:
         fbo.use()
         draws = [*programs.reversed_groups, (*programs.background, -1)]
         if glare:
-            fbo.color_mask = _FINAL_AND_RELIT
-            if relit_rects is not None:
-                # inside the rectangles first, both targets, their depth written a few steps
-                # nearer (ties still go to the last drawn, as with the equality test); the
-                # frame's draw then writes the 8-bit codes only and passes those pixels by
-                ctx.depth_func = "<="
-                fbo.depth_mask = True
-                ctx.polygon_offset = (0.0, -RELIT_DEPTH_STEPS)
-                self._draw_groups(draws, cameras, fbo, w, h, relit_rects)
-                ctx.polygon_offset = (0.0, 0.0)
-                fbo.depth_mask = write
-                ctx.depth_func = test
-                fbo.color_mask = _ONLY_FINAL
+            fbo.color_mask = _ONLY_FINAL
         self._draw_groups(draws, cameras, fbo, w, h)
         if glare:
             fbo.color_mask = _ALL
@@ -353,18 +332,12 @@ class ForwardPath:
         fbo: Any,
         w: int,
         h: int,
-        scissors: Sequence[Rect | None] | None = None,
     ) -> None:
         """Each draw (its run of triangles; -1: a full-screen triangle) in every view of
-        `fbo` (`w`×`h` each, side by side); with `scissors`, only inside each view's
-        rectangle (None: that view not at all)."""
+        `fbo` (`w`×`h` each, side by side)."""
         # each program draws every view before the next is bound: half the program changes
         for prog, vao, run in draws:
             for i, cam in enumerate(cameras):
-                if scissors is not None:
-                    if scissors[i] is None:
-                        continue
-                    fbo.scissor = scissors[i]
                 if run >= 0:
                     # run `run` of view i's part, in that part's reversed order
                     first, length, runs = self._view_runs[i]
@@ -380,40 +353,43 @@ class ForwardPath:
                 if "u_inv_exposure" in members(prog):  # CG objects do not read the capture
                     prog["u_inv_exposure"].value = 1.0 / cam.view.exposure
                 vao.render(first=span[0], vertices=span[1])
-        if scissors is not None:
-            fbo.scissor = None
 
     def glare_rects(
         self, footprints: Sequence[Rect | None], sigma_px: tuple[float, float], w: int, h: int
-    ) -> tuple[list[Rect | None], list[Rect | None]]:
-        """(inner, outer) rectangles of each view (x, y, w, h in the side-by-side frame,
-        None where no shell is in view): the blur has a finite support, so outside each
-        shell's screen rectangle grown by it (inner) the glare is exactly zero, and the
-        glare of the inner one reads the layer only inside the outer one.
+    ) -> list[Region | None]:
+        """Each view's (inner, outer, lit) rectangles (x, y, w, h in the side-by-side
+        frame; None where no shell is in view): the blur has a finite support, so outside
+        each shell's screen rectangle grown by it (inner) the glare is exactly zero, and the
+        glare of the inner one reads the layer only inside the outer one; the shells write
+        the layer only inside their own rectangle, which aligned to the downsampling's
+        blocks is the lit one (the outer one where the layer is blurred as it is).
         `footprints`: each view's `shell_rect` (cameras.py)."""
         support, align = self.glare_pass.support(sigma_px, w, h)
-        inner: list[Rect | None] = []
-        outer: list[Rect | None] = []
+        regions: list[Region | None] = []
         for i, fp in enumerate(footprints):
-            inner.append(None if fp is None else grow_rect(fp, support, i * w, w, h, 1))
-            outer.append(None if fp is None else grow_rect(fp, 2 * support, i * w, w, h, align))
-        return inner, outer
+            if fp is None:
+                regions.append(None)
+                continue
+            outer = grow_rect(fp, 2 * support, i * w, w, h, align)
+            lit = grow_rect(fp, 0, i * w, w, h, align) if align > 1 else outer
+            regions.append((grow_rect(fp, support, i * w, w, h, 1), outer, lit))
+        return regions
 
-    def clear_layer(self, glare_fbo: Any, outer: Sequence[Rect | None]) -> None:
-        """Zero the glare layer (the third target of `glare_fbo`) in the outer rectangles,
-        before the shading pass, whose shells write their codes into it."""
+    def clear_layer(self, glare_fbo: Any, regions: Sequence[Region | None]) -> None:
+        """Zero the glare layer (the second target of `glare_fbo`) in the lit rectangles,
+        before the shading pass, whose shells write their codes into it (the glare passes
+        read the layer outside them as zero: llvmpipe clears by drawing, so by the area)."""
         glare_fbo.depth_mask = False  # clear() would clear the shared depth buffer too
         glare_fbo.color_mask = _ONLY_LAYER
         glare_fbo.use()
-        for r in outer:
+        for r in regions:
             if r is not None:
-                glare_fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=r)
+                glare_fbo.clear(0.0, 0.0, 0.0, 0.0, viewport=r[2])
         glare_fbo.color_mask = _ALL
 
     def glare(
         self,
-        inner: Sequence[Rect | None],
-        outer: Sequence[Rect | None],
+        regions: Sequence[Region | None],
         targets: dict[str, Any],
         sigma_px: tuple[float, float],
         strength: float,
@@ -421,17 +397,17 @@ class ForwardPath:
     ) -> None:
         """Glare around the emitters only (`glare_rects`): outside the inner rectangles the
         8-bit frame the shading pass wrote stays; inside, the glare layer (the shells'
-        codes, written by the shading pass into the cleared outer rectangles) is blurred
-        and added to the unclipped codes the pass wrote beside the 8-bit ones."""
+        codes, written by the shading pass into the cleared lit rectangles) is blurred and
+        added to it."""
         self.ctx.disable(self.ctx.DEPTH_TEST)
         self.glare_pass.run(
-            targets["relit"],
+            targets["final"],
             targets["layer"],
             w,
             sigma_px,
             strength,
-            targets["composite_fbo"],
-            regions=[(a, b) for a, b in zip(inner, outer, strict=True) if a and b],
+            targets["final_fbo"],
+            regions=[r for r in regions if r is not None],
         )
 
     def release(self) -> None:

@@ -1,7 +1,7 @@
 """Glare on the GPU: the separable normalised Gaussian of `andon.engine.glare` over the
 emitter layer, at full resolution for small σ and on a layer downsampled by 2^k for large σ
 (so no pass takes more than ⌈4·glare_max_sigma⌉ + 1 taps a side: bounded cost), then added
-to the relit frame with the state's strength."""
+to the 8-bit relit frame with the state's strength, in place."""
 
 from __future__ import annotations
 
@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from andon.engine.gl.cameras import Rect
 from andon.engine.gl.scene_gpu import GpuSettings
 from andon.engine.gl.shaders import build_program
 from andon.engine.glare import gaussian_weights
@@ -41,16 +42,30 @@ def _weights(sigma: float, taps: int) -> bytes:
     return gaussian_weights(sigma, np.arange(taps, dtype=np.float64)).astype(np.float32).tobytes()
 
 
+# (inner, outer, lit) rectangles of one view (x, y, w, h in the full-resolution frame):
+# `GlarePass.run`
+Region = tuple[Rect, Rect, Rect]
+
+
 class GlarePass:
     """Owns the glare programs and the ping-pong textures of each level. `wait`
-    (GlContext.wait) runs before each pass: every pass reads what the one before drew."""
+    (GlContext.wait) runs before each pass: every pass reads what the one before drew;
+    `barrier` (GlContext.texture_barrier) before the composite, which reads the pixels it
+    writes."""
 
-    def __init__(self, ctx: Any, settings: GpuSettings, wait: Callable[[], None]) -> None:
+    def __init__(
+        self,
+        ctx: Any,
+        settings: GpuSettings,
+        wait: Callable[[], None],
+        barrier: Callable[[], None],
+    ) -> None:
         self.ctx = ctx
         self.settings = settings
         self._wait = wait
-        self._programs: dict[tuple[str, int], Any] = {}
-        self._vao: dict[tuple[str, int], Any] = {}
+        self._barrier = barrier
+        self._programs: dict[tuple[str, int, int], Any] = {}
+        self._vao: dict[tuple[str, int, int], Any] = {}
         self._targets: dict[tuple[int, int, int], tuple[Any, Any]] = {}
         # the blur and the composite read texels at their centres (glare.glsl): NEAREST,
         # also from textures that other passes read LINEAR
@@ -58,12 +73,13 @@ class GlarePass:
             filter=(ctx.NEAREST, ctx.NEAREST), repeat_x=False, repeat_y=False
         )
 
-    def _program(self, kind: str, taps: int = 1) -> tuple[Any, Any]:
-        """The program of a pass: "down" (`taps` = levels), "blur" or "composite"."""
-        key = (kind, taps)
+    def _program(self, kind: str, taps: int = 1, views: int = 1) -> tuple[Any, Any]:
+        """The program of a pass: "down" (`taps` = levels, for `views` views side by
+        side), "blur" or "composite"."""
+        key = (kind, taps, views)
         if key not in self._programs:
             if kind == "down":
-                prog = build_program(self.ctx, "downsample.glsl", {"LEVELS": taps})
+                prog = build_program(self.ctx, "downsample.glsl", {"LEVELS": taps, "VIEWS": views})
             else:
                 defines = {"TAPS": taps, "COMPOSITE": kind == "composite"}
                 prog = build_program(self.ctx, "glare.glsl", defines)
@@ -93,20 +109,24 @@ class GlarePass:
 
     def run(
         self,
-        relit: Any,
+        frame: Any,
         layer: Any,
         eye_width: int,
         sigma_px: tuple[float, float],
         strength: float,
-        out_fbo: Any,
-        regions: list[tuple[tuple[int, int, int, int], tuple[int, int, int, int]]] | None = None,
+        frame_fbo: Any,
+        regions: list[Region] | None = None,
     ) -> None:
-        """Blur `layer`, add strength × blur to `relit`, write 8-bit codes into `out_fbo`.
+        """Blur `layer` and add strength × blur to the 8-bit `frame` (a texture, the
+        only colour target of `frame_fbo`), in place.
 
-        With `regions` ((inner, outer) rectangles x, y, w, h of the full-resolution frame),
-        only those are worked on: `layer` must be valid in each outer rectangle, `relit`
-        in each inner one, the outer must hold the inner grown by `support()` and be
-        aligned to its block size; only the inner rectangles of `out_fbo` are written."""
+        With `regions` (each view's (inner, outer, lit) rectangles of the full-resolution
+        frame), only those are worked on: the outer must hold the inner grown by
+        `support()`, and it and the lit one be aligned to its block size; `layer` must be
+        valid in each lit rectangle and, without downsampling (`support()`'s block 1), in
+        each outer one (elsewhere it is read as zero); only the inner rectangles of
+        `frame` are written. Without: the whole `layer` is valid and the whole frame
+        written."""
         w, h = layer.size
         sigma = max(sigma_px)
         k, _, _ = glare_plan(sigma, eye_width, h, self.settings.glare_max_sigma)
@@ -117,7 +137,7 @@ class GlarePass:
                 vao.render(vertices=3)
                 return
             # each view's own rectangle: a box around both would cover the frame between them
-            rects = [r for r, _ in regions] if inner else [r for _, r in regions]
+            rects = [r[0] if inner else r[1] for r in regions]
             for x, y, rw, rh in rects:
                 fbo.scissor = (x // scale, y // scale, -(-rw // scale), -(-rh // scale))
                 vao.render(vertices=3)
@@ -129,9 +149,20 @@ class GlarePass:
             # one pass of filtered fetches: `layer` must be filtered LINEAR
             cw, ch, ew = w >> k, h >> k, eye_width >> k
             tex, fbo = self._target(cw, ch, 10)
-            prog, vao = self._program("down", k)
+            views = max(1, w // eye_width)
+            prog, vao = self._program("down", k, views)
             src.use(0)
             prog["u_source"].value = 0
+            prog["u_eye_width"].value = ew
+            lit = np.tile(np.array([0.0, 0.0, 1e9, 1e9], dtype=np.float32), (views, 1))
+            for _, _, (x, y, rw, rh) in regions or []:
+                lit[min(x // eye_width, views - 1)] = (
+                    x >> k,
+                    y >> k,
+                    (x + rw) >> k,
+                    (y + rh) >> k,
+                )
+            prog["u_lit"].write(lit.tobytes())
             fbo.use()
             fbo.viewport = (0, 0, cw, ch)
             draw(vao, fbo, 2**k)
@@ -155,19 +186,22 @@ class GlarePass:
             src = tex
         self._nearest.clear(0)
         prog, vao = self._program("composite")
-        relit.use(0)
+        frame.use(0)
         src.use(1)
         if not k:  # read at its texels' centres; a downsampled layer is upsampled LINEAR
             self._nearest.use(1)
-        prog["u_relit"].value = 0
+        prog["u_frame"].value = 0
         prog["u_blurred"].value = 1
         prog["u_strength"].value = strength
         prog["u_eye_width"].value = eye_width
         prog["u_low_eye_width"].value = ew
         prog["u_blur_scale"].value = (cw / w, ch / h) if k else (1.0, 1.0)
-        out_fbo.use()
-        out_fbo.viewport = (0, 0, w, h)
-        draw(vao, out_fbo, 1, inner=True)
+        frame_fbo.use()
+        frame_fbo.viewport = (0, 0, w, h)
+        # each pixel reads only itself, once, before writing itself: defined after a
+        # texture barrier (OpenGL 4.5, 9.3.1)
+        self._barrier()
+        draw(vao, frame_fbo, 1, inner=True)
         self._nearest.clear(1)
 
     def release(self) -> None:

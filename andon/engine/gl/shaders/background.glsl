@@ -16,18 +16,11 @@ uniform vec3 u_tone;
 uniform int u_default_material;
 uniform float u_output_scale;   // 1/255 into an 8-bit target, 1 into a float one
 layout(location = 0) out vec4 o_color;
-#if defined RELIT_OUT
-#include "relit.glsl"
-layout(location = 1) out vec4 o_relit;  // unclipped codes (relit.glsl), for the composite
-#endif
 
 void main() {
     vec3 captured = at_pixel(u_captured).rgb * 255.0;
     Curves m = material_curves(u_default_material);
     vec3 relit = forward3(m, u_tone * (inverse3(m, captured) * u_inv_exposure));
     o_color = vec4(relit * u_output_scale, 1.0);
-#if defined RELIT_OUT
-    o_relit = vec4(relit / RELIT_RANGE, 1.0);
-#endif
 }
 #endif

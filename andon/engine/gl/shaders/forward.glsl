@@ -6,7 +6,8 @@
 // by material kind so table lookups exist only in the draw of the table materials
 // (HAS_TABLE): llvmpipe runs both sides of every branch, so only separate programs save.
 //
-// Output: relit codes × u_output_scale (1/255 into an 8-bit target, 1 into a float one).
+// Output: relit codes × u_output_scale (1/255 into an 8-bit target, 1 into a float one). In
+// a glare frame too the surfaces write only these: the composite adds the glare to them.
 
 #if defined VERTEX_SHADER
 #include "response.glsl"
@@ -45,10 +46,6 @@ uniform float u_inv_exposure;   // 1 / this view's exposure
 uniform float u_output_scale;
 
 layout(location = 0) out vec4 o_color;
-#if defined RELIT_OUT
-#include "relit.glsl"
-layout(location = 1) out vec4 o_relit;  // unclipped codes (relit.glsl), for the composite
-#endif
 
 void main() {
     vec3 captured = vec3(0.0);
@@ -60,8 +57,5 @@ void main() {
     m.b = v_curve_b;
     vec3 relit = shade(m, LAYER, captured, u_inv_exposure, v_position, v_normal, v_uv, v_object);
     o_color = vec4(relit * u_output_scale, 1.0);
-#if defined RELIT_OUT
-    o_relit = vec4(relit / RELIT_RANGE, 1.0);
-#endif
 }
 #endif

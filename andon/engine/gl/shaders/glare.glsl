@@ -1,7 +1,10 @@
 // Glare: one pass of the separable normalised Gaussian over the glare layer (codes), taps
 // outside the eye's own half of the side-by-side image count as zero (light blurred past
-// the border is lost, as in the reference). COMPOSITE adds strength · blur to the relit
-// codes and writes the final 8-bit image.
+// the border is lost, as in the reference). COMPOSITE adds strength · blur to the 8-bit
+// frame's codes, reading each pixel of the frame it writes (a texture barrier before:
+// GlContext.texture_barrier). The codes it adds to are rounded to integers: every curve
+// clamps to [0, 255], so the 8-bit frame holds the relit codes but for that rounding, which
+// moves a final code by at most one (docs/engine.md).
 // Texels are read with texture() at their centres through NEAREST sampling (glare_pass.py
 // binds a NEAREST sampler where a texture is LINEAR for another pass): the texel texelFetch
 // would read, and cheaper on llvmpipe (pixel.glsl).
@@ -14,8 +17,7 @@ uniform vec2 u_direction;        // (1, 0) or (0, 1)
 uniform float u_weights[TAPS];   // weights for offsets 0..TAPS-1, symmetric
 uniform int u_eye_width;         // one eye's width at this pass's resolution
 #if defined COMPOSITE
-#include "relit.glsl"
-uniform sampler2D u_relit;       // full-resolution relit codes (relit.glsl)
+uniform sampler2D u_frame;       // the 8-bit frame, full resolution
 uniform sampler2D u_blurred;     // the blurred layer (possibly at lower resolution)
 uniform float u_strength;
 uniform vec2 u_blur_scale;       // blurred texture size / full size
@@ -26,8 +28,8 @@ out vec4 o_color;
 void main() {
 #if defined COMPOSITE
     ivec2 px = ivec2(gl_FragCoord.xy);
-    vec2 at = gl_FragCoord.xy / vec2(textureSize(u_relit, 0));
-    vec3 relit = texture(u_relit, at).rgb * RELIT_RANGE;
+    vec2 at = gl_FragCoord.xy / vec2(textureSize(u_frame, 0));
+    vec3 relit = texture(u_frame, at).rgb * 255.0;
     vec2 size = vec2(textureSize(u_blurred, 0));
     vec3 glare;
     if (u_blur_scale.x >= 1.0) {

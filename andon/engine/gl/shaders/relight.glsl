@@ -15,10 +15,9 @@ uniform int u_default_material;
 uniform int u_eye_width;
 uniform float u_inv_exposure[N_VIEWS];  // 1 / each view's exposure (f⁻¹(c) / exposure)
 
-#include "relit.glsl"
-layout(location = 0) out vec4 o_relit;  // 8-bit codes, or in a glare frame relit.glsl's
+layout(location = 0) out vec4 o_color;  // the 8-bit frame (codes / 255)
 #if defined GLARE
-layout(location = 1) out vec4 o_glare;
+layout(location = 1) out vec4 o_glare;  // the glare layer: the shells' codes, 0 elsewhere
 #endif
 
 void main() {
@@ -37,11 +36,9 @@ void main() {
         relit = shade(material_curves(int(g1.w + 0.5)), layer, captured, inv_exposure, g0.xyz,
                       g1.xyz, g2.xy, int(g2.z + 0.5));
     }
+    o_color = vec4(relit / 255.0, 1.0);
 #if defined GLARE
-    o_relit = vec4(relit / RELIT_RANGE, 1.0);
     o_glare = vec4(layer == 3 ? relit : vec3(0.0), 1.0);
-#else
-    o_relit = vec4(relit / 255.0, 1.0);
 #endif
 }
 #endif

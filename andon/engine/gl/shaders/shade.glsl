@@ -56,10 +56,10 @@ uniform sampler2D u_cached;            // ΔE of the still lights per lightmap t
 uniform sampler2D u_cached_cg;         // the same per texel of the CG objects' charts
 #endif
 
-// Relit codes (unclipped) of a pixel: `captured` codes, `inv_exposure` of its view, position
-// `p` relative to the frame origin, unit normal `n`, lightmap `uv` (CG objects: their chart
-// per triangle), object (CG) or light slot
-// (shell) `obj`, and the curves `m` of its material.
+// Relit codes (in [0, 255]: every curve clamps; not rounded) of a pixel: `captured` codes,
+// `inv_exposure` of its view, position `p` relative to the frame origin, unit normal `n`,
+// lightmap `uv` (CG objects: their chart per triangle), object (CG) or light slot (shell)
+// `obj`, and the curves `m` of its material.
 vec3 shade(Curves m, int layer, vec3 captured, float inv_exposure, vec3 p, vec3 n, vec2 uv,
            int obj) {
     if (layer == 0) return forward3(m, u_tone * (inverse3(m, captured) * inv_exposure));

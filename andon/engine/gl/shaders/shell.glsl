@@ -1,7 +1,8 @@
 // Emitter shells: an exact sphere per emitter, ray-cast in the fragment shader over a
 // proxy cube, so its silhouette, normal and depth match the float64 reference's analytic
 // sphere. Writes the same G-buffer as gbuffer.glsl with layer 3; FORWARD shades it instead
-// (shade.glsl, codes × u_output_scale).
+// (shade.glsl, codes × u_output_scale), and with GLARE_LAYER writes its codes to the glare
+// layer too.
 
 #if defined VERTEX_SHADER
 in vec3 in_corner;            // unit cube corner in [-1, 1]^3
@@ -31,10 +32,8 @@ uniform float u_slot;         // the emitter's light slot
 #include "shade.glsl"
 uniform float u_output_scale;
 layout(location = 0) out vec4 o_color;
-#if defined RELIT_OUT
-#include "relit.glsl"
-layout(location = 1) out vec4 o_relit;  // unclipped codes (relit.glsl)
-layout(location = 2) out vec4 o_layer;  // the glare layer: the shells' own codes
+#if defined GLARE_LAYER
+layout(location = 1) out vec4 o_layer;  // the glare layer: the shells' own codes
 #endif
 #else
 layout(location = 0) out vec4 g_position;
@@ -60,8 +59,7 @@ void main() {
     vec3 relit = shade(material_curves(int(u_material + 0.5)), 3, vec3(0.0), 1.0, p,
                        normalize(p - u_sphere.xyz), vec2(0.0), int(u_slot + 0.5));
     o_color = vec4(relit * u_output_scale, 1.0);
-#if defined RELIT_OUT
-    o_relit = vec4(relit / RELIT_RANGE, 1.0);
+#if defined GLARE_LAYER
     o_layer = vec4(relit, 1.0);
 #endif
 #else
