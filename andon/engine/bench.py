@@ -113,7 +113,9 @@ class Target:
 TARGET_RESOLUTION = (640, 480)
 TARGETS = (
     Target("lights still: at least 60 stereo fps", "default (lights still)", min_fps=60.0),
-    Target("every light moving: at least 30 stereo fps", "default, every light moving", 30.0),
+    Target(
+        "every light moving: at least 30 stereo fps", "default, every light moving", min_fps=30.0
+    ),
     Target(
         "lights still: relighting at most 2x the null pipeline",
         "default (lights still)",
