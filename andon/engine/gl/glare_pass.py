@@ -131,17 +131,31 @@ class GlarePass:
         sigma = max(sigma_px)
         k, _, _ = glare_plan(sigma, eye_width, h, self.settings.glare_max_sigma)
 
-        def draw(vao: Any, fbo: Any, scale: int, inner: bool = False) -> None:
+        def draw(vao: Any, fbo: Any, scale: int, rect: Callable[[Region], Rect]) -> None:
             self._wait()
             if regions is None:
                 vao.render(vertices=3)
                 return
             # each view's own rectangle: a box around both would cover the frame between them
-            rects = [r[0] if inner else r[1] for r in regions]
-            for x, y, rw, rh in rects:
+            for x, y, rw, rh in (rect(r) for r in regions):
                 fbo.scissor = (x // scale, y // scale, -(-rw // scale), -(-rh // scale))
                 vao.render(vertices=3)
             fbo.scissor = None
+
+        # What each pass must cover: the composite the inner rectangle; the vertical blur the
+        # texels its bilinear upsampling reads there (the inner one grown by a texel of the
+        # blurred level); the horizontal one those columns over the rows the vertical one
+        # reads (the outer rectangle's); the downsampling the whole outer rectangle.
+        step = 2**k
+
+        def read(r: Region) -> Rect:
+            x, y, rw, rh = r[0]
+            x0, y0 = max(0, x - step), max(0, y - step)
+            return (x0, y0, min(w, x + rw + step) - x0, min(h, y + rh + step) - y0)
+
+        def columns(r: Region) -> Rect:
+            x, _, rw, _ = read(r)
+            return (x, r[1][1], rw, r[1][3])
 
         src = layer
         cw, ch, ew = w, h, eye_width
@@ -165,7 +179,7 @@ class GlarePass:
             prog["u_lit"].write(lit.tobytes())
             fbo.use()
             fbo.viewport = (0, 0, cw, ch)
-            draw(vao, fbo, 2**k)
+            draw(vao, fbo, 2**k, lambda r: r[1])
             src = tex
         scale = 2**k
         for axis, s in ((0, sigma_px[0] / scale), (1, sigma_px[1] / scale)):
@@ -182,7 +196,7 @@ class GlarePass:
             prog["u_eye_width"].value = ew
             fbo.use()
             fbo.viewport = (0, 0, cw, ch)
-            draw(vao, fbo, scale)
+            draw(vao, fbo, scale, columns if axis == 0 else read)
             src = tex
         self._nearest.clear(0)
         prog, vao = self._program("composite")
@@ -201,7 +215,7 @@ class GlarePass:
         # each pixel reads only itself, once, before writing itself: defined after a
         # texture barrier (OpenGL 4.5, 9.3.1)
         self._barrier()
-        draw(vao, frame_fbo, 1, inner=True)
+        draw(vao, frame_fbo, 1, lambda r: r[0])
         self._nearest.clear(1)
 
     def release(self) -> None:
