@@ -114,12 +114,11 @@ def frustum_corners(cam: Camera) -> NDArray[np.float64]:
     far plane: every point the view can see lies in their convex hull."""
     intr, pose = cam.view.intrinsics, cam.view.pose
     eye = np.asarray(pose.position, dtype=np.float64)
-    out = []
-    for u in (0.0, float(intr.width)):
-        for v in (0.0, float(intr.height)):
-            ray = pose.rotation @ np.array([(u - intr.cx) / intr.fx, (v - intr.cy) / intr.fy, 1.0])
-            out += [eye + cam.near * ray, eye + cam.far * ray]
-    return np.asarray(out)
+    u = (np.array([0.0, 0.0, intr.width, intr.width]) - intr.cx) / intr.fx
+    v = (np.array([0.0, intr.height, 0.0, intr.height]) - intr.cy) / intr.fy
+    rays = np.column_stack([u, v, np.ones(4)]) @ pose.rotation.T  # (4, 3) world directions
+    depth = np.array([cam.near, cam.far])
+    return (eye + rays[:, None, :] * depth[None, :, None]).reshape(8, 3)
 
 
 def frame_cameras(
