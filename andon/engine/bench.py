@@ -135,12 +135,12 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
         if row is None:
             continue
         if t.min_fps is not None:
-            value, bound, met = row["fps_median"], t.min_fps, row["fps_median"] >= t.min_fps
-            unit = "stereo fps"
+            value, bound, unit = row["fps_median"], t.min_fps, "stereo fps"
+            met = value >= bound
         else:
             assert t.max_over_null is not None
-            value, bound = row["relight_over_null"], t.max_over_null
-            met, unit = value <= bound, "x null"
+            value, bound, unit = row["relight_over_null"], t.max_over_null, "x null"
+            met = value <= bound
         verdicts.append(
             {
                 "target": t.name,

@@ -130,15 +130,19 @@ class GlarePass:
         w, h = layer.size
         sigma = max(sigma_px)
         k, _, _ = glare_plan(sigma, eye_width, h, self.settings.glare_max_sigma)
+        scale = 2**k  # full-resolution pixels per texel of the blurred level
 
-        def draw(vao: Any, fbo: Any, scale: int, rect: Callable[[Region], Rect]) -> None:
+        def draw(vao: Any, fbo: Any, per_texel: int, rect: Callable[[Region], Rect]) -> None:
+            """One pass into `fbo`, whose texels are `per_texel` pixels a side, over each
+            view's `rect` of its region."""
             self._wait()
             if regions is None:
                 vao.render(vertices=3)
                 return
             # each view's own rectangle: a box around both would cover the frame between them
             for x, y, rw, rh in (rect(r) for r in regions):
-                fbo.scissor = (x // scale, y // scale, -(-rw // scale), -(-rh // scale))
+                d = per_texel
+                fbo.scissor = (x // d, y // d, -(-rw // d), -(-rh // d))
                 vao.render(vertices=3)
             fbo.scissor = None
 
@@ -146,12 +150,10 @@ class GlarePass:
         # texels its bilinear upsampling reads there (the inner one grown by a texel of the
         # blurred level); the horizontal one those columns over the rows the vertical one
         # reads (the outer rectangle's); the downsampling the whole outer rectangle.
-        step = 2**k
-
         def read(r: Region) -> Rect:
             x, y, rw, rh = r[0]
-            x0, y0 = max(0, x - step), max(0, y - step)
-            return (x0, y0, min(w, x + rw + step) - x0, min(h, y + rh + step) - y0)
+            x0, y0 = max(0, x - scale), max(0, y - scale)
+            return (x0, y0, min(w, x + rw + scale) - x0, min(h, y + rh + scale) - y0)
 
         def columns(r: Region) -> Rect:
             x, _, rw, _ = read(r)
@@ -179,9 +181,8 @@ class GlarePass:
             prog["u_lit"].write(lit.tobytes())
             fbo.use()
             fbo.viewport = (0, 0, cw, ch)
-            draw(vao, fbo, 2**k, lambda r: r[1])
+            draw(vao, fbo, scale, lambda r: r[1])
             src = tex
-        scale = 2**k
         for axis, s in ((0, sigma_px[0] / scale), (1, sigma_px[1] / scale)):
             if s <= 0:
                 continue
