@@ -6,7 +6,8 @@ a reduced resolution (its own depth pre-pass, live.glsl) and the shading pass in
 among the texels of each pixel's own plane (shade.glsl).
 
 Programs are specialised per triangle group (layer, table materials or not), so table
-lookups run only on table materials' pixels: llvmpipe runs both sides of every branch. The
+lookups exist only in the programs of table materials (llvmpipe runs both sides of a branch
+wherever a block's pixels differ, as they do at the edges between materials). The
 shading pass tests depth for equality with the pre-pass, whose program computes the same
 invariant clip position; where triangles tie at the stored depth the pre-pass keeps the
 first drawn (as the G-buffer does) and the shading pass draws in reverse, so that the same

@@ -4,7 +4,7 @@
 // hidden fragment is shaded and no G-buffer is written or read.
 // The material's curves come as flat varyings, looked up once per vertex. Draws are split
 // by material kind so table lookups exist only in the draw of the table materials
-// (HAS_TABLE): llvmpipe runs both sides of every branch, so only separate programs save.
+// (HAS_TABLE): llvmpipe runs both sides of a branch wherever a block's pixels differ.
 //
 // Output: relit codes × u_output_scale (1/255 into an 8-bit target, 1 into a float one). In
 // a glare frame too the surfaces write only these: the composite adds the glare to them.

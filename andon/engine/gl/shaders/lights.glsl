@@ -20,8 +20,8 @@ uniform vec4 u_lights[N_LIGHTS * LIGHT_ROWS];
 // no azimuth to compute, 3 axially symmetric with few polar angles: the file's own
 // piecewise-linear curve in θ compiled in as IES_F<slot>(θ), no texture), fixed when the
 // program is built (SLOT_KINDS, SLOT_SHADOWS, SLOT_IES: comma lists): with the loops
-// unrolled the branches on them fold away, which matters on a software rasteriser that
-// runs both sides of every branch. Without them the values are read from u_lights per pixel.
+// unrolled the branches on them fold away, so no code exists for the kinds a slot is not.
+// Without them the values are read from u_lights per pixel.
 #if defined SLOT_KINDS
 const int SLOT_KIND[N_LIGHTS] = int[N_LIGHTS](SLOT_KINDS);
 const int SLOT_SHADOW[N_LIGHTS] = int[N_LIGHTS](SLOT_SHADOWS);
@@ -71,7 +71,8 @@ float visibility(int i, vec3 v, vec3 n, float dist) {
         ref = c.x - c.y * r;
     } else if (kind == 2) {
         // the face of the major axis and its (right, up) (CUBE_FACES in shadows.py),
-        // written as selects: a software rasteriser runs every branch anyway
+        // written as selects: the face changes from pixel to pixel within a block, where
+        // a software rasteriser would run every branch anyway
         vec3 a = abs(d);
         bool xm = a.x >= a.y && a.x >= a.z;
         bool ym = a.y >= a.z;
