@@ -516,3 +516,41 @@ def test_welcome_names_limits_and_lowers_in_flight(service: Running) -> None:
     assert welcome.limits["max_frame_bytes"] == service.settings.max_frame_bytes
     assert welcome.state_version == service.services.live.version
     assert json.dumps(welcome.limits)  # plain numbers
+
+
+def test_jpeg_codec_keeps_the_rgb_channel_order() -> None:
+    """The engine's images are RGB; a JPEG on the wire is an ordinary colour JPEG (what any
+    decoder shows): red stays red both ways, through the server's codec and the client's."""
+    import cv2
+
+    from andon.client.streaming import _decode_all
+    from andon.server import sessions
+
+    h, w = 32, 48
+    rgb = np.zeros((h, w, 3), np.uint8)
+    rgb[:, :16, 0] = 255  # red | green | blue bands
+    rgb[:, 16:32, 1] = 255
+    rgb[:, 32:, 2] = 255
+    bands = [
+        (slice(4, -4), slice(2, 14)),
+        (slice(4, -4), slice(18, 30)),
+        (slice(4, -4), slice(34, 46)),
+    ]
+
+    def means(img: np.ndarray) -> np.ndarray:
+        return np.array([img[ys, xs].reshape(-1, 3).mean(axis=0) for ys, xs in bands])
+
+    expected = np.eye(3) * 255.0  # band k holds only channel k
+    data = sessions.encode_jpeg(rgb, 95)
+    as_bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    np.testing.assert_allclose(means(as_bgr[..., ::-1]), expected, atol=12.0)
+
+    spec = p.ViewSpec("left", 40.0, 40.0, w / 2, h / 2, w, h)
+    ok, from_bgr = cv2.imencode(".jpg", rgb[..., ::-1].copy(), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    decoded = sessions.decode_jpeg(from_bgr.tobytes(), spec, "views[0].jpeg")
+    assert decoded.dtype == np.uint8 and decoded.flags.c_contiguous
+    np.testing.assert_allclose(means(decoded), expected, atol=12.0)
+
+    (client_view,) = _decode_all([p.RelitImage("left", data)])
+    np.testing.assert_allclose(means(client_view), expected, atol=12.0)

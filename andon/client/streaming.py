@@ -218,7 +218,7 @@ class StreamClient:
                     images = [u(im) for u, im in zip(self.undistort, images, strict=True)]
                 jpegs = []
                 for im in images:
-                    ok, buf = cv2.imencode(".jpg", np.ascontiguousarray(im[..., ::-1]), params)
+                    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(im, cv2.COLOR_RGB2BGR), params)
                     if not ok:
                         raise RuntimeError("JPEG encoding failed")
                     jpegs.append(buf.tobytes())
@@ -350,7 +350,7 @@ def _decode_all(views: Sequence[p.RelitImage]) -> tuple[NDArray[np.uint8], ...]:
         img = cv2.imdecode(np.frombuffer(v.jpeg, np.uint8), cv2.IMREAD_COLOR)
         if img is None:
             raise p.ProtocolError(p.BAD_JPEG, "the relit JPEG does not decode", v.name)
-        out.append(np.ascontiguousarray(img[..., ::-1], dtype=np.uint8))
+        out.append(np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8))
     return tuple(out)
 
 
@@ -376,7 +376,7 @@ class VideoSink:
         self._writer: Any = None
 
     def show(self, relit: RelitFrame) -> None:
-        frame = np.concatenate(relit.images, axis=1)[..., ::-1]
+        frame = cv2.cvtColor(np.concatenate(relit.images, axis=1), cv2.COLOR_RGB2BGR)
         if self._writer is None:
             h, w = frame.shape[:2]
             self._writer = cv2.VideoWriter(

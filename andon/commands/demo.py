@@ -225,7 +225,9 @@ def run_offline(args: argparse.Namespace) -> int:
                 intr = cam.intrinsics.to_intrinsics().scaled(args.scale)
                 captured = ref.capture(intr, pose)
                 ok, jpeg = cv2.imencode(
-                    ".jpg", captured[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, args.jpeg_quality]
+                    ".jpg",
+                    cv2.cvtColor(captured, cv2.COLOR_RGB2BGR),
+                    [cv2.IMWRITE_JPEG_QUALITY, args.jpeg_quality],
                 )
                 if not ok:
                     raise CommandError("JPEG encoding failed")
@@ -233,13 +235,14 @@ def run_offline(args: argparse.Namespace) -> int:
                 decoded = cv2.imdecode(jpeg, cv2.IMREAD_COLOR)
                 if decoded is None:
                     raise CommandError("JPEG decoding failed")
-                rgb = np.ascontiguousarray(decoded[..., ::-1], dtype=np.uint8)
+                rgb = np.asarray(cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB), dtype=np.uint8)
                 views.append(View(rgb, intr, pose))
             relit = renderer.relight(views, state)
             for cam, view, image in zip(rig.views, views, relit, strict=True):
                 truth = ref.ground_truth(view.intrinsics, view.pose, state)
                 errors.append(float(np.abs(image.astype(np.float64) - truth.codes).mean()))
-                cv2.imwrite(str(frames_dir / f"{i:03d}_{cam.name}_relit.png"), image[..., ::-1])
+                relit_png = frames_dir / f"{i:03d}_{cam.name}_relit.png"
+                cv2.imwrite(str(relit_png), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
                 bar.advance()
     renderer.close()
     summary = {

@@ -67,7 +67,7 @@ def read_capture(path: str, intr: Intrinsics) -> NDArray[np.uint8]:
         raise CommandError(
             f"{path}: expected {intr.width}x{intr.height}, got {img.shape[1]}x{img.shape[0]}"
         )
-    return np.ascontiguousarray(img[..., ::-1], dtype=np.uint8)
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -88,7 +88,7 @@ def run(args: argparse.Namespace) -> int:
     else:
         captured = ref.capture(intr, pose)
     result = ref.relight_view(View(captured, intr, pose), state)
-    if not cv2.imwrite(args.out, result.image[..., ::-1]):
+    if not cv2.imwrite(args.out, cv2.cvtColor(result.image, cv2.COLOR_RGB2BGR)):
         raise CommandError(f"{args.out}: cannot write the image")
     if args.json:
         print(

@@ -218,7 +218,7 @@ def false_colour(
     t = (np.log10(np.maximum(lux, lo)) - np.log10(lo)) / (np.log10(hi) - np.log10(lo))
     idx = np.clip(np.rint(t * 255), 0, 255).astype(np.uint8)
     bgr = cv2.applyColorMap(idx, cv2.COLORMAP_TURBO)
-    rgb = np.ascontiguousarray(bgr[..., ::-1])
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     rgb[~seen] = 64
     return rgb, lo, hi
 

@@ -58,7 +58,7 @@ def decode_jpeg(data: bytes, spec: p.ViewSpec, where: str) -> NDArray[np.uint8]:
             f"expected a {spec.width}x{spec.height} image for view {spec.name!r}, got {w}x{h}",
             where,
         )
-    return np.ascontiguousarray(img[..., ::-1])
+    return np.asarray(cv2.cvtColor(img, cv2.COLOR_BGR2RGB), dtype=np.uint8)
 
 
 def encode_jpeg(image: NDArray[np.uint8], quality: int) -> bytes:
@@ -66,7 +66,7 @@ def encode_jpeg(image: NDArray[np.uint8], quality: int) -> bytes:
     import cv2
 
     ok, buf = cv2.imencode(
-        ".jpg", np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_JPEG_QUALITY, quality]
+        ".jpg", cv2.cvtColor(image, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, quality]
     )
     if not ok:
         raise RuntimeError("JPEG encoding failed")
