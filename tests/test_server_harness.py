@@ -26,7 +26,7 @@ from websockets.asyncio.client import ClientConnection
 
 from andon import protocol as p
 from andon.engine.geometry import Pose, look_at
-from andon.server.app import create_app
+from andon.server.app import create_app, websocket_options
 from andon.server.settings import Settings
 from andon.server.worker import RendererFactory
 
@@ -130,8 +130,7 @@ def start_server(settings: Settings, renderer_factory: RendererFactory | None = 
         port=0,
         log_level="warning",
         lifespan="on",
-        ws="websockets-sansio",
-        ws_max_size=2 * settings.max_frame_bytes + (1 << 20),
+        **websocket_options(settings),
     )
     server = uvicorn.Server(config)
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)

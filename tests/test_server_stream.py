@@ -554,3 +554,17 @@ def test_jpeg_codec_keeps_the_rgb_channel_order() -> None:
 
     (client_view,) = _decode_all([p.RelitImage("left", data)])
     np.testing.assert_allclose(means(client_view), expected, atol=12.0)
+
+
+def test_stream_negotiates_no_per_message_compression(service: Running) -> None:
+    """A client offering permessage-deflate (websockets' default) gets none: the frames are
+    JPEGs, which only cost CPU to deflate."""
+
+    async def go() -> list[Any]:
+        ws, _ = await open_stream(service, compression="deflate")
+        try:
+            return list(ws.protocol.extensions)
+        finally:
+            await ws.close()
+
+    assert asyncio.run(go()) == []

@@ -240,7 +240,10 @@ class StreamClient:
         backoff = BACKOFF_INITIAL_S
         while not self._stop.is_set():
             try:
-                async with websockets.connect(self.url, max_size=64 * 2**20) as ws:
+                # JPEGs do not deflate: offering per-message compression would only cost CPU
+                async with websockets.connect(
+                    self.url, max_size=64 * 2**20, compression=None
+                ) as ws:
                     backoff = BACKOFF_INITIAL_S
                     await self._session(ws)
             except (OSError, websockets.WebSocketException, p.ProtocolError) as exc:

@@ -41,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
 
     import uvicorn
 
-    from andon.server.app import create_app
+    from andon.server.app import create_app, websocket_options
     from andon.server.settings import load_settings
 
     settings = load_settings(args)
@@ -71,11 +71,10 @@ def run(args: argparse.Namespace) -> int:
         host=host,
         port=settings.port,
         log_level=settings.log_level,
-        ws_max_size=2 * settings.max_frame_bytes + (1 << 20),
-        ws="websockets-sansio",
         lifespan="on",
         # the access log would print stream URLs with their ?token= query
         access_log=False,
+        **websocket_options(settings),
     )
     uvicorn.Server(config).run()
     return 0

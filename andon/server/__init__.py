@@ -11,6 +11,7 @@ from typing import Any
 
 _EXPORTS: dict[str, str] = {
     "create_app": "app",
+    "websocket_options": "app",
     "Settings": "settings",
     "load_settings": "settings",
     "Store": "store",

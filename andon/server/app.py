@@ -184,6 +184,18 @@ def _import_demo(store: Store, data_dir: Path, limits: UploadLimits) -> None:
         shutil.rmtree(private, ignore_errors=True)
 
 
+def websocket_options(settings: Settings) -> dict[str, Any]:
+    """The WebSocket options of every uvicorn that serves the app (`uvicorn.Config`
+    keywords): the sans-I/O implementation, messages up to two frames of the configured
+    size, and no per-message compression — the frames are JPEGs, which deflate cannot shrink,
+    and compressing them cost ≈ 7 % of the CPU of an end-to-end run (docs/benchmarks.md)."""
+    return {
+        "ws": "websockets-sansio",
+        "ws_max_size": 2 * settings.max_frame_bytes + (1 << 20),
+        "ws_per_message_deflate": False,
+    }
+
+
 def create_app(settings: Settings, *, renderer_factory: RendererFactory | None = None) -> FastAPI:
     """The service's ASGI app. Nothing starts until its lifespan runs. `renderer_factory`
     replaces `open_renderer` (tests: a renderer with controlled timing)."""
