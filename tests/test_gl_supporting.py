@@ -115,3 +115,43 @@ def test_lights_outside_a_closed_room_are_shadowed_by_its_walls(
                 base = engine.relight([view], LightingState())[0]
                 same = np.abs(out.astype(int) - base.astype(int)).max(-1) <= 1
                 assert same.mean() >= 0.99
+
+
+def test_an_eye_inside_every_supporting_plane_sees_nothing_behind_them() -> None:
+    faces = SupportingFaces(_corners(_room(), box(*BLOCK)))
+    assert faces.inside(np.array([0.5, -1.0, 2.0]))
+    assert not faces.inside(np.array([0.5, -1.0, 3.5]))  # on the ceiling's plane
+    assert not faces.inside(np.array([2.4, 0.0, 1.0]))  # beyond the +x wall
+    reused = SupportingFaces(_corners(_room(), box(*BLOCK)), extreme=faces.extreme)
+    assert list(reused.index) == list(faces.index)
+    assert not SupportingFaces(_corners(plane(2.0))).inside(np.array([0.0, 0.0, 1.0]))
+
+
+def test_walls_drawn_after_the_rest_from_inside_shade_each_pixel_once(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """From an eye inside the room its walls, floor and ceiling follow the block (listed
+    first, so that drawn in their own place the walls would come first and the block be
+    shaded over them): every pixel is shaded exactly once, and the frame agrees with the
+    reference. From below the floor's plane the faces are drawn in their place: it agrees
+    too."""
+    scene = make_bundle({"block.ply": box(*BLOCK), "room.ply": _room()})
+    intr = Intrinsics(fx=40.0, fy=40.0, cx=47.5, cy=35.5, width=96, height=72)
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    state = LightingState(lights=(PointLight(id="p", position=(0.6, 0.4, 1.6), intensity=60.0),))
+    dark = LightingState()  # no light: the frame is the shading pass alone
+    inside = look_at([0.3, -1.5, 1.2], [0.0, 0.0, 0.55], up=[0.0, 0.0, 1.0])
+    below = look_at([0.3, -1.0, -0.6], [0.0, 0.0, 0.0], up=[0.0, 1.0, 0.0])
+    with GlEngine(bundle, context=gl) as engine:
+        for pose in (inside, below):
+            view = View(np.full((intr.height, intr.width, 3), 70, np.uint8), intr, pose)
+            query = gl.ctx.query(samples=True)
+            with query:
+                engine.relight([view], dark)
+            if pose is inside:
+                assert query.samples == intr.width * intr.height
+            for s in (dark, state):
+                out = engine.relight([view], s)[0]
+                a = compare(out, ref.relight([view], s)[0], view, s, ref)
+                assert a.unexplained == 0 and a.within_1 >= 0.99 and a.interior_max <= 1, a

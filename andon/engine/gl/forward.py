@@ -5,6 +5,12 @@ With `GpuSettings.live_scale` > 1 the per-pixel lights' ΔE is worked out first 
 a reduced resolution (its own depth pre-pass, live.glsl) and the shading pass interpolates it
 among the texels of each pixel's own plane (shade.glsl).
 
+The scene's supporting faces (a room's walls, floor and ceiling: supporting.py) come last
+in the order, in runs of their own; from an eye inside all their planes nothing lies behind
+them, so the pre-pass leaves them out and the shading pass draws them after the rest,
+tested against it: their hidden pixels are rejected before they are shaded (the demo's still
+frame shaded ≈ 709k fragments for 614k pixels before, ≈ 632k with it).
+
 Programs are specialised per triangle group (layer, table materials or not), so table
 lookups exist only in the programs of table materials (llvmpipe runs both sides of a branch
 wherever a block's pixels differ, as they do at the edges between materials). The
@@ -95,6 +101,8 @@ class ForwardPath:
         self._culled: tuple[bytes | None, bytes, int] | None = None  # what _cull last wrote for
         self._order = np.zeros(0, dtype=np.int64)
         self._runs: list[tuple[int, int, int, int]] = []
+        self._first_last_run = 0  # the runs from here on hold the supporting faces
+        self._hull_last = False  # this frame draws them last (every eye inside their planes)
         # per view: (first triangle of its part, its length, each run's (start, count))
         self._view_runs: list[tuple[int, int, NDArray[np.int64]]] = []
 
@@ -175,7 +183,9 @@ class ForwardPath:
         if masks is not None:
             first, count = self.gpu.surface_triangles
             mask[first : first + count] = masks
-        self._order, self._runs = group_order(self.gpu.triangle_group, mask)
+        last = self.gpu.triangle_hull
+        self._order, self._runs = group_order(self.gpu.triangle_group, mask, last)
+        self._first_last_run = sum(1 for r in self._runs if not last[self._order[r[2]]])
         self._arranged = key
 
     def _cull(self, cameras: Sequence[Camera]) -> None:
@@ -245,12 +255,14 @@ class ForwardPath:
         h: int,
         alpha: float = 0.0,
         surfaces: bool = True,
+        all_faces: bool = False,
     ) -> None:
         """Depth of the nearest surface or CG object per pixel of `fbo`, views of `w`×`h`
         side by side (shells write their own depth in the first shading pass: they are
         small); colour targets of `fbo` are cleared to (0, 0, 0, `alpha`). `surfaces`
         False: the depth is only cleared, for a shading pass that finds it itself
-        (`shade(prepassed=False)`)."""
+        (`shade(prepassed=False)`). From an eye inside the supporting faces' planes (every
+        view's) they are left out, for `shade` to draw last, unless `all_faces`."""
         ctx = self.ctx
         fbo.depth_mask = True
         fbo.use()
@@ -260,13 +272,20 @@ class ForwardPath:
         ctx.depth_func = "<"
         ctx.disable(ctx.CULL_FACE)
         self._cull(cameras)
+        anchor = self.gpu.anchor
+        self._hull_last = self._first_last_run < len(self._runs) and all(
+            self.gpu.hull.inside(np.asarray(cam.view.pose.position, dtype=np.float64) - anchor)
+            for cam in cameras
+        )
         if not surfaces:
             return
         prog, vao = self._program("depth.glsl", {})
         for i, cam in enumerate(cameras):
             fbo.viewport = (i * w, 0, w, h)
             geometry_uniforms(prog, cam)
-            first, length, _ = self._view_runs[i]
+            first, length, runs = self._view_runs[i]
+            if self._hull_last and not all_faces:
+                length = int(runs[self._first_last_run][0])  # the faces before them
             vao.render(first=3 * first, vertices=3 * length)
 
     def live_pass(
@@ -275,7 +294,8 @@ class ForwardPath:
         """ΔE of the per-pixel lights into `fbo` (a float target and its own depth), views
         of `w`×`h` side by side (the reduced size): its own depth pre-pass, then each
         visible pixel once (live.glsl)."""
-        self.depth_prepass(cameras, fbo, w, h, alpha=1e30)  # a plane key nothing matches
+        # a plane key nothing matches; every face, as this pass tests them all for equality
+        self.depth_prepass(cameras, fbo, w, h, alpha=1e30, all_faces=True)
         self.ctx.depth_func = "=="
         fbo.depth_mask = False
         draws = [
@@ -302,7 +322,11 @@ class ForwardPath:
         `prepassed` False (no pre-pass drew the surfaces' depth): the surfaces test
         less-or-equal and write their depth, so the nearest fragment is the one kept and,
         drawn in the reverse order, ties go to the same triangle as with the pre-pass's
-        equality test — a hidden fragment drawn before what hides it is shaded too."""
+        equality test — a hidden fragment drawn before what hides it is shaded too.
+        Where the pre-pass left the supporting faces out, they follow the rest, tested
+        strictly nearer and written: a surface touching one keeps the pixels they tie on
+        (where an object meets a wall the reference sees the object: the demo's frames
+        differed from it by 20–69 codes on ≈ 18 such pixels drawn the other way)."""
         ctx = self.ctx
         for prog in programs.all():
             if "u_output_scale" in members(prog):  # not the reduced-resolution pass's
@@ -313,10 +337,23 @@ class ForwardPath:
         ctx.depth_func = test
         fbo.depth_mask = write
         fbo.use()
-        draws = [*programs.reversed_groups, (*programs.background, -1)]
+        background: Draw = (*programs.background, -1)
         if glare:
             fbo.color_mask = _ONLY_FINAL
-        self._draw_groups(draws, cameras, fbo, w, h)
+        if self._hull_last:
+            split = self._first_last_run
+            self._draw_groups(
+                [d for d in programs.reversed_groups if d[2] < split], cameras, fbo, w, h
+            )
+            ctx.depth_func = "<"
+            fbo.depth_mask = True
+            hull = [d for d in programs.reversed_groups if d[2] >= split]
+            self._draw_groups(hull, cameras, fbo, w, h)
+            ctx.depth_func = test
+            fbo.depth_mask = write
+            self._draw_groups([background], cameras, fbo, w, h)
+        else:
+            self._draw_groups([*programs.reversed_groups, background], cameras, fbo, w, h)
         if glare:
             fbo.color_mask = _ALL
         # shells are not in the pre-pass: they write their depth over what they hide

@@ -222,13 +222,15 @@ class LightReach:
 
 
 def group_order(
-    group: NDArray[np.int64], mask: NDArray[np.int64]
+    group: NDArray[np.int64], mask: NDArray[np.int64], last: NDArray[np.bool_] | None = None
 ) -> tuple[NDArray[np.int64], list[tuple[int, int, int, int]]]:
-    """The triangles sorted by (group, mask, index), and the runs of that order as
-    (group, mask, first, count) in triangles."""
-    order = np.lexsort((np.arange(len(group)), mask, group))
-    g, m = group[order], mask[order]
-    change = np.flatnonzero((np.diff(g) != 0) | (np.diff(m) != 0)) + 1
+    """The triangles sorted by (group, mask, index) — with `last`, those it flags after all
+    the others, in runs of their own —, and the runs of that order as (group, mask, first,
+    count) in triangles."""
+    tail = np.zeros(len(group), dtype=bool) if last is None else np.asarray(last, dtype=bool)
+    order = np.lexsort((np.arange(len(group)), mask, group, tail))
+    g, m, t = group[order], mask[order], tail[order]
+    change = np.flatnonzero((np.diff(g) != 0) | (np.diff(m) != 0) | (np.diff(t) != 0)) + 1
     starts = np.concatenate([[0], change])
     ends = np.concatenate([change, [len(order)]])
     runs = [(int(g[s]), int(m[s]), int(s), int(e - s)) for s, e in zip(starts, ends, strict=True)]

@@ -236,6 +236,14 @@ class SceneGpu:
         self.shadow_solids = Solids(shadow_positions.reshape(-1, 3, 3))
         # faces in the scene's supporting planes shadow nothing from a light inside them
         self.shadow_supporting = SupportingFaces(shadow_positions.reshape(-1, 3, 3))
+        # ... and of the drawn ones, which the forward path draws last from an eye inside
+        # them (the same points, but for the grid split's, which lie on their triangles)
+        self.hull = SupportingFaces(
+            np.ascontiguousarray(rows[:, :3]).reshape(-1, 3, 3),
+            extreme=self.shadow_supporting.extreme,
+        )
+        self.triangle_hull = np.zeros(len(rows) // 3, dtype=bool)  # per drawn triangle
+        self.triangle_hull[self.hull.index] = True
         # which per-pixel lights can reach each surface triangle (reach.py), when asked for
         first, count = self.layer_range(int(LAYER_SURFACE))
         self.surface_triangles = (first // 3, count // 3)  # (first triangle, count)

@@ -8,6 +8,11 @@ cleared far depth (lit), as it would be with it drawn. Those faces are most of a
 area, and a software rasteriser pays for every covered texel of a tile (the demo's moving
 cube faces: ≈ 1.8 ms a frame). Receivers off the scene's geometry are the emitters' shells,
 which move: a face is left out only while every shell lies on its inner side too.
+
+For the same reason nothing of the scene lies behind a supporting face seen from a point
+inside all their planes (`inside`): the ray from there leaves every plane's inner side where
+it meets the face and never comes back. The forward path draws them after everything else
+from such an eye, so the depth test rejects their hidden pixels before they are shaded.
 """
 
 from __future__ import annotations
@@ -30,9 +35,13 @@ SUPPORT_CHUNK = 1 << 22
 
 class SupportingFaces:
     """The triangles (m, 3, 3) (anchor-relative metres) that lie in a supporting plane of
-    the scene: `index` into them, with each plane's inner unit normal and offset."""
+    the scene: `index` into them, with each plane's inner unit normal and offset.
+    `extreme`: the vertices of the convex hull of the same points (`extreme` of another
+    instance over the same scene), so that it is not found twice."""
 
-    def __init__(self, corners: NDArray[np.float32]) -> None:
+    def __init__(
+        self, corners: NDArray[np.float32], extreme: NDArray[np.float64] | None = None
+    ) -> None:
         tri = np.asarray(corners, dtype=np.float64).reshape(-1, 3, 3)
         points = tri.reshape(-1, 3)
         size = float(np.linalg.norm(np.ptp(points, axis=0))) if len(points) else 0.0
@@ -40,10 +49,15 @@ class SupportingFaces:
         self.index = np.zeros(0, dtype=np.int64)
         self.normal = np.zeros((0, 3))
         self.offset = np.zeros(0)
-        try:
-            extreme = points[ConvexHull(points).vertices]
-        except (QhullError, ValueError):
-            return  # a flat (or empty) scene: no triangle can come between a light and it
+        self.extreme = np.zeros((0, 3))
+        if extreme is None:
+            try:
+                extreme = points[ConvexHull(points).vertices]
+            except (QhullError, ValueError):
+                return  # a flat (or empty) scene: no triangle can come between a light and it
+        if not len(extreme):
+            return
+        self.extreme = extreme
         if len(extreme) * len(tri) > MAX_SUPPORT_TESTS:
             return
         cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
@@ -70,6 +84,12 @@ class SupportingFaces:
     @property
     def any(self) -> bool:
         return len(self.index) > 0
+
+    def inside(self, point: NDArray[np.float64]) -> bool:
+        """Whether `point` (anchor-relative metres) lies inside every face's plane by more
+        than the tolerance — seen from it, no part of the scene lies behind any of the
+        faces (False where there are none)."""
+        return self.any and bool((self.normal @ point - self.offset > self.tolerance).all())
 
     def idle(
         self, light: NDArray[np.float64], shells: list[tuple[NDArray[np.float64], float]]
