@@ -16,7 +16,7 @@ from andon.engine.agreement import compare
 from andon.engine.bundle import load_bundle
 from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
 from andon.engine.gl import GlContext, GlEngine, GpuSettings
-from andon.engine.gl.reach import split_on_grid
+from andon.engine.gl.reach import group_order, split_on_grid
 from andon.engine.reference import ReferenceRelighter, View
 
 
@@ -156,3 +156,15 @@ def test_frames_with_light_masks_equal_frames_without(gl: GlContext, demo: Path)
                 assert agree.off_pixels == agree.geometric_edge_off, agree
                 assert agree.off_pixels <= 0.002 * x.shape[0] * x.shape[1], agree
                 assert agree.interior_max <= 1, agree
+
+
+def test_group_order_sorts_the_flagged_triangles_last_in_runs_of_their_own() -> None:
+    group = np.array([1, 0, 1, 0, 1, 0])
+    mask = np.array([-1, -1, -1, 3, -1, -1])
+    order, runs = group_order(group, mask)
+    assert list(order) == [1, 5, 3, 0, 2, 4]
+    assert runs == [(0, -1, 0, 2), (0, 3, 2, 1), (1, -1, 3, 3)]
+    last = np.array([False, True, True, False, False, False])
+    order, runs = group_order(group, mask, last)
+    assert list(order) == [5, 3, 0, 4, 1, 2]  # the flagged ones after all the others
+    assert runs == [(0, -1, 0, 1), (0, 3, 1, 1), (1, -1, 2, 2), (0, -1, 4, 1), (1, -1, 5, 1)]

@@ -187,8 +187,8 @@ def _import_demo(store: Store, data_dir: Path, limits: UploadLimits) -> None:
 def websocket_options(settings: Settings) -> dict[str, Any]:
     """The WebSocket options of every uvicorn that serves the app (`uvicorn.Config`
     keywords): the sans-I/O implementation, messages up to two frames of the configured
-    size, and no per-message compression — the frames are JPEGs, which deflate cannot shrink,
-    and compressing them cost ≈ 7 % of the CPU of an end-to-end run (docs/benchmarks.md)."""
+    size, and no per-message compression — the frames are JPEGs, which deflate shrinks by
+    ≈ 4 % for ≈ 5 ms of CPU each (≈ 7 % of an end-to-end run's CPU: docs/benchmarks.md)."""
     return {
         "ws": "websockets-sansio",
         "ws_max_size": 2 * settings.max_frame_bytes + (1 << 20),
