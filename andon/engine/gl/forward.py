@@ -341,14 +341,11 @@ class ForwardPath:
         if glare:
             fbo.color_mask = _ONLY_FINAL
         if self._hull_last:
-            split = self._first_last_run
-            self._draw_groups(
-                [d for d in programs.reversed_groups if d[2] < split], cameras, fbo, w, h
-            )
+            split, groups = self._first_last_run, programs.reversed_groups
+            self._draw_groups([d for d in groups if d[2] < split], cameras, fbo, w, h)
             ctx.depth_func = "<"
             fbo.depth_mask = True
-            hull = [d for d in programs.reversed_groups if d[2] >= split]
-            self._draw_groups(hull, cameras, fbo, w, h)
+            self._draw_groups([d for d in groups if d[2] >= split], cameras, fbo, w, h)
             ctx.depth_func = test
             fbo.depth_mask = write
             self._draw_groups([background], cameras, fbo, w, h)

@@ -89,7 +89,7 @@ class SupportingFaces:
         """Whether `point` (anchor-relative metres) lies inside every face's plane by more
         than the tolerance — seen from it, no part of the scene lies behind any of the
         faces (False where there are none)."""
-        return self.any and bool((self.normal @ point - self.offset > self.tolerance).all())
+        return self.any and bool(self.idle(point, []).all())
 
     def idle(
         self, light: NDArray[np.float64], shells: list[tuple[NDArray[np.float64], float]]
