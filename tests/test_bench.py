@@ -7,6 +7,9 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from typing import Any
+
+import pytest
 
 from andon.engine.bench import targets
 
@@ -89,3 +92,31 @@ def test_targets_judge_the_default_rows_at_640x480_only() -> None:
     # exactly at the bound counts as met; a run without the moving row judges only the rest
     result["rows"] = [_row("default (lights still)", [640, 480], 60.0, 2.0)]
     assert [t["met"] for t in targets(result)] == [True, True]
+
+
+def test_rows_on_the_camera_path_see_every_pose_of_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from andon.engine.bench import FULL_ROWS, PATH_POSES, Bench
+    from andon.engine.gl import GlEngine
+
+    seen: list[tuple[float, ...]] = []
+    relight = GlEngine.relight
+
+    def spy(self: GlEngine, views: Any, state: Any) -> Any:
+        seen.append(tuple(views[0].pose.position))
+        return relight(self, views, state)
+
+    monkeypatch.setattr(GlEngine, "relight", spy)
+    rows = tuple(r for r in FULL_ROWS if r.path)
+    assert [r.moving for r in rows] == [False, True]
+    result = Bench(tmp_path, [(48, 36)], rows, frames=8, warmup=1).run()
+    # the rig's poses a frame apart along the walk, each one used; the default it takes
+    # turns with stands at the first
+    assert len(set(seen)) == PATH_POSES
+    for r in result["rows"]:
+        assert r["camera_path"] is True
+        assert r["over_default"] > 0.0
+        # its error is that of the standing views' pose, which the reference is of
+        assert 0.8 < r["within_1"] <= 1.0 and r["psnr_db"] > 20.0
+    assert len(list(tmp_path.glob("capture_48x36*.npz"))) == PATH_POSES

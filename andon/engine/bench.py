@@ -30,12 +30,17 @@ from andon.engine.lighting import LightingState
 from andon.engine.reference import ReferenceRelighter, View
 
 BENCH_TIME = 1.0  # seconds along the demo's camera path
+# rows on the camera path: the rig's poses this far apart from BENCH_TIME on (a frame at
+# 30 fps), taken in turn, one a frame, so that the views change every frame as an HMD's do
+PATH_POSES = 8
+PATH_STEP = 1.0 / 30.0
 PAIRED_BLOCK = 5  # frames a setting and the default take in turns in a paired pass
 
 
 @dataclass(frozen=True)
 class Row:
-    """One setting: a name, GpuSettings overrides, whether lights move every frame."""
+    """One setting: a name, GpuSettings overrides, whether lights move every frame and
+    whether the views follow the demo's camera path (otherwise they stay at BENCH_TIME)."""
 
     config: str
     overrides: dict[str, Any]
@@ -43,6 +48,7 @@ class Row:
     # > 0: every light moves for this many frames, then stands for as many (p95 then holds
     # the frames in which stopped lights enter the illuminance maps)
     cycle: int = 0
+    path: bool = False
 
 
 FULL_ROWS = (
@@ -90,6 +96,10 @@ FULL_ROWS = (
     Row("light masks per triangle (0.5 m grid), moving", {"light_reach": 0.5}, moving=True),
     Row("CG objects lit per pixel (no CG map), still", {"cg_map": False}),
     Row("default, lights moving 6 frames then still 6", {}, cycle=6),
+    # an HMD's views change every frame; "× default" is then the price of that against the
+    # rows above, whose views stand still
+    Row("camera on its path, lights still", {}, path=True),
+    Row("camera on its path, every light moving", {}, moving=True, path=True),
 )
 LARGE_ROWS = FULL_ROWS[:3]
 QUICK_ROWS = (
@@ -245,16 +255,21 @@ class Bench:
         self.progress = progress or (lambda _f: None)
 
     def _views(
-        self, bundle: SceneBundle, ref: ReferenceRelighter, size: tuple[int, int]
+        self, bundle: SceneBundle, ref: ReferenceRelighter, size: tuple[int, int], step: int = 0
     ) -> list[View]:
+        """The demo rig's views at `size` and BENCH_TIME + `step` · PATH_STEP on its camera
+        path, with the reference's captures of them (cached in the folder)."""
         rig = bundle.scene.rig("hmd")
-        poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], BENCH_TIME))
+        at = BENCH_TIME + step * PATH_STEP
+        poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], at))
         base = rig.views[0].intrinsics.to_intrinsics()
         w, h = size
         # the demo's lens, scaled to the width; the height crops or extends the field
         s = w / base.width
         intr = Intrinsics(base.fx * s, base.fy * s, (w - 1) / 2, (h - 1) / 2, w, h)
-        cache = self.folder / f"capture_{w}x{h}.npz"
+        cache = self.folder / (
+            f"capture_{w}x{h}.npz" if step == 0 else f"capture_{w}x{h}_{step}.npz"
+        )
         if cache.is_file():
             data = np.load(cache)
             images = [data[f"v{i}"] for i in range(len(poses))]
@@ -282,25 +297,30 @@ class Bench:
         with GlContext() as gl:
             for size, rows in plan:
                 views = self._views(bundle, ref, size)
+                path = [views]
+                if any(row.path for row in rows):
+                    path += [self._views(bundle, ref, size, k) for k in range(1, PATH_POSES)]
                 reference = [r.image for r in ref.relight(views, state)]
                 results = []
                 for row in rows:
                     settings = replace(GpuSettings(), **row.overrides)
                     with GlEngine(bundle, settings, context=gl) as engine:
-                        results.append(self._row(engine, row, views, state, reference, size))
+                        results.append(self._row(engine, row, path, state, reference, size))
                     done += 1
                     self.progress(done / total)
                 # a second timing pass in reverse order: load from the machine's neighbours
                 # only ever adds time, and a burst of it falls on other rows in each pass.
                 # A setting's pass alternates with the default's on the same frames, so
                 # its ratio to the default holds however the machine's speed drifts.
+                # A row on the camera path takes turns with the default whose views stand.
                 for row, result in reversed(list(zip(rows, results, strict=True))):
                     settings = replace(GpuSettings(), **row.overrides)
                     with GlEngine(bundle, settings, context=gl) as engine:
-                        mine = self._frame(engine, row, views, state)
-                        if row.overrides:
+                        mine = self._frame(engine, row, path, state)
+                        if row.overrides or row.path:
                             with GlEngine(bundle, context=gl) as default:
-                                theirs = self._frame(default, row, views, state)
+                                standing = replace(row, overrides={}, path=False)
+                                theirs = self._frame(default, standing, path, state)
                                 times, base = self._paired(mine, theirs)
                             result["over_default"] = float(np.median(times) / np.median(base))
                         else:
@@ -404,11 +424,13 @@ class Bench:
 
     @staticmethod
     def _frame(
-        engine: Any, row: Row, views: list[View], state: LightingState
+        engine: Any, row: Row, path: list[list[View]], state: LightingState
     ) -> Callable[[int], list[NDArray[np.uint8]]]:
-        """Frame k of `row`: the state it relights, still, moving or in its cycle."""
+        """Frame k of `row`: the state it relights, still, moving or in its cycle, seen by
+        `path[0]` or, for a row on the camera path, by `path[k mod len(path)]`."""
 
         def frame(k: int) -> list[NDArray[np.uint8]]:
+            views = path[k % len(path)] if row.path else path[0]
             if row.cycle:
                 # moving, or standing where the last move left the lights
                 last = k if (k // row.cycle) % 2 == 0 else (k // row.cycle) * row.cycle - 1
@@ -425,14 +447,16 @@ class Bench:
         self,
         engine: Any,
         row: Row,
-        views: list[View],
+        path: list[list[View]],
         state: LightingState,
         reference: list[NDArray[np.uint8]],
         size: tuple[int, int],
     ) -> dict[str, Any]:
-        """The row's first timing pass, its error against the reference and its stages."""
-        frame = self._frame(engine, row, views, state)
+        """The row's first timing pass, its error against the reference (for the views of
+        `path[0]`, which `reference` is of) and its stages."""
+        frame = self._frame(engine, row, path, state)
         times = self._time(frame)
+        views = path[0]
         # the error of what this setting shows for the reference state: after warm-up for
         # still rows (the illuminance map is in use), the first frame of a move otherwise
         images = engine.relight(views, state.model_copy(update={"version": 10_000}))
@@ -456,6 +480,7 @@ class Bench:
             "resolution": list(size),
             "lights_moving": row.moving,
             "cycle_frames": row.cycle,
+            "camera_path": row.path,
             "psnr_db": float(min(err)),
             "within_1": float(min(within)),
             "stages_ms": {k: float(np.median(v)) for k, v in stages.items()},
