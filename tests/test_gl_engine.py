@@ -616,6 +616,42 @@ def test_still_lights_reuse_their_shadow_tiles(gl: GlContext, make_bundle: Bundl
             assert engine.stats.shadow_tiles_rendered == tiles
 
 
+def test_the_moving_texture_holds_only_the_moving_lights_tiles(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """Its whole clear costs by its size: one light dragged while the others stand clears
+    that light's tiles, and the frame agrees with the reference, reading both textures."""
+    scene = make_bundle(
+        {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}
+    )
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    view = View(np.full((INTR.height, INTR.width, 3), 90, np.uint8), INTR, DOWN)
+    point = PointLight(id="p", position=(0.1, 0.0, 1.5), intensity=80.0)
+    spot = SpotLight(id="s", position=(-1.0, -0.5, 1.8), direction=(1, 0.5, -1.5), intensity=200.0)
+    res = GpuSettings().shadow_moving_resolution
+    with GlEngine(bundle, context=gl) as engine:
+        engine.relight([view], LightingState(lights=(point, spot)))
+        assert engine.shadows.moving_texture.size == (7 * res, res)  # a cube map and a spot
+        for version in (1, 2, 3):  # standing: both get full-resolution tiles
+            engine.relight([view], LightingState(lights=(point, spot), version=version))
+        for step in (1, 2):  # the spot dragged, the point light standing
+            moved = spot.model_copy(update={"position": (-1.0, -0.5 + 0.05 * step, 1.8)})
+            state = LightingState(lights=(point, moved), version=3 + step)
+            (out,) = engine.relight([view], state)
+            assert engine.shadows.moving_texture.size == (res, res)
+            assert engine.stats.variant["SLOT_SHADOW_MOVING"] == "0, 1"
+            (want,) = ref.relight([view], state)
+            assert_agrees([(out, compare(out, want, view, state, ref), view)], 0.99)
+        # both dragged: side by side again
+        lights = (
+            point.model_copy(update={"position": (0.1, 0.05, 1.5)}),
+            moved.model_copy(update={"position": (-1.0, -0.3, 1.8)}),
+        )
+        engine.relight([view], LightingState(lights=lights, version=6))
+        assert engine.shadows.moving_texture.size == (7 * res, res)
+
+
 def test_culled_lights_provably_change_nothing(gl: GlContext, make_bundle: BundleMaker) -> None:
     mats = [linear_material("m", 2.0), linear_material("bg", 2.0)]
     scene = make_bundle({"floor.ply": plane(6.0)}, materials=mats)

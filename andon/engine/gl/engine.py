@@ -810,6 +810,7 @@ class GlEngine:
             u["u_atlas"] = self.shadows.atlas_uniform
             if any(s.moving for s in shadow_slots.values()):
                 bind("u_shadow_moving", self.shadows.moving_texture)
+                u["u_atlas_moving"] = self.shadows.moving_atlas_uniform
         if (cached or folded) and self.illum is not None:
             bind("u_cached", self.illum.sum)
         if cached and self.cg_illum is not None:

@@ -13,10 +13,11 @@ fetch). Tiles are rendered relative to the scene anchor and re-rendered only whe
 light's position, aim or cone changed: a still light costs nothing per frame. A light that
 changed is rendered at `shadow_moving_resolution` (cheaper, softer edges while it moves);
 once it is unchanged its tiles are rendered again at full resolution, one light a frame.
-Tiles at the moving resolution live in a texture of their own (the atlas's layout, cells of
-that resolution), cleared whole whenever one of them is drawn — then every light on moving
-tiles draws its own again —, since a software rasteriser clears a scissored tile by drawing
-it but a whole texture as memory.
+Tiles at the moving resolution live in a texture of their own, cleared whole whenever one of
+them is drawn — then every light on moving tiles draws its own again —, since a software
+rasteriser clears a scissored tile by drawing it but a whole texture as memory. So that
+texture holds only the lights on moving tiles, their tiles side by side, and is as large as
+they need: an operator dragging one light pays for clearing its tiles, not the atlas's.
 At the lower resolution a cube map renders only the faces that can hold a point the views
 see (their frusta, `visible_faces`); a face a later view needs is rendered when it is needed.
 Full-resolution tiles are always whole: only those serve the illuminance map. Perspective
@@ -56,6 +57,8 @@ SHADOW_SPOT, SHADOW_CUBE, SHADOW_PARABOLOID = 1, 2, 3
 # far · (far / near) / 2^24 ≈ 6e-5 · far at the far plane (a 512² cube face's texel there is
 # 4e-3 · far); occluders nearer the light than this (or its radius) cast no shadow
 SHADOW_NEAR_RATIO = 1e-3
+# moving textures of different layouts kept allocated (which lights move changes)
+MOVING_TARGETS_KEPT = 2
 # the spot's map covers its outer cone plus this margin, so the cone edge is never clamped
 SPOT_MARGIN_DEG = 2.0
 # a cube face counts as seen when a frustum reaches within this slope of it (the receivers'
@@ -150,17 +153,23 @@ class ShadowAtlas:
         self._box_corners = box_corners(*gpu.bbox)  # the scene's: every tile's far plane
         self.texture: Any = None
         self.fbo: Any = None
-        # tiles at the moving resolution live in a texture of their own with the atlas's
-        # layout, cleared whole (llvmpipe clears a scissored tile by drawing it; a whole
-        # texture it clears as memory)
+        # tiles at the moving resolution live in a texture of their own, cleared whole
+        # (llvmpipe clears a scissored tile by drawing it; a whole texture it clears as
+        # memory), with only the moving lights' tiles: its layout fits them
         self.moving_texture: Any = None
         self._moving_fbo: Any = None
+        self.moving_cols = 0
+        self.moving_rows = 0
+        # the last few moving textures by layout, so that lights starting and stopping do
+        # not allocate one each time (a clear of fresh memory also faults its pages in)
+        self._moving_targets: dict[tuple[int, int], tuple[Any, Any]] = {}
         self.cols = 0
         self.rows = 0
         # what each tile holds now: (light key, face, resolution) — a light is cached when
         # its tiles still hold its key, whatever other lights were drawn since
         self._content: list[tuple[Any, int, int] | None] = []
-        self._moving: list[tuple[Any, int] | None] = []  # (light key, face) of moving tiles
+        # what the moving texture holds: light id → (key, first cell, faces drawn)
+        self._moving: dict[str, tuple[Any, int, frozenset[int]]] = {}
         self._keys: dict[str, Any] = {}  # each light's key in the last frame
         self._programs: dict[bool, tuple[Any, Any]] = {}
         # a light's perspective tiles leave out the back faces of closed parts it is outside
@@ -193,7 +202,6 @@ class ShadowAtlas:
         self.texture, self.fbo = self._depth_target(cols * self.res, rows * self.res)
         self.cols, self.rows = cols, rows
         self._content = [None] * (cols * rows)
-        self._moving = [None] * (cols * rows)
         return True
 
     @property
@@ -208,11 +216,35 @@ class ShadowAtlas:
         tex.repeat_x = tex.repeat_y = False
         return tex, self.ctx.framebuffer(depth_attachment=tex)
 
-    def _release_textures(self) -> None:
-        for fbo, tex in ((self.fbo, self.texture), (self._moving_fbo, self.moving_texture)):
-            if tex is not None:
+    def _moving_target(self, cells: int) -> None:
+        """Make the moving texture one of `cells` cells of the moving resolution (a row of
+        them, as many rows as the GL's texture size needs), cleared."""
+        res = self._moving_res
+        cols = max(1, min(cells, self.ctx.info["GL_MAX_TEXTURE_SIZE"] // res))
+        layout = (cols, math.ceil(cells / cols))
+        target = self._moving_targets.pop(layout, None)
+        if target is None:
+            if len(self._moving_targets) >= MOVING_TARGETS_KEPT:
+                oldest = next(iter(self._moving_targets))
+                tex, fbo = self._moving_targets.pop(oldest)
                 fbo.release()
                 tex.release()
+            target = self._depth_target(layout[0] * res, layout[1] * res)
+        self._moving_targets[layout] = target  # the most recent last
+        self.moving_texture, self._moving_fbo = target
+        self.moving_cols, self.moving_rows = layout
+        self._moving_fbo.use()
+        self._moving_fbo.clear(depth=1.0)
+
+    def _release_textures(self) -> None:
+        if self.texture is not None:
+            self.fbo.release()
+            self.texture.release()
+        for tex, fbo in self._moving_targets.values():
+            fbo.release()
+            tex.release()
+        self._moving_targets.clear()
+        self._moving = {}
         self.texture = self.fbo = self.moving_texture = self._moving_fbo = None
 
     def cell_size(self, slot: ShadowSlot) -> int:
@@ -223,6 +255,12 @@ class ShadowAtlas:
     def atlas_uniform(self) -> tuple[float, float, float, float]:
         """lights.glsl `u_atlas`: (columns, 1 / columns, 1 / rows, 0)."""
         return (float(self.cols), 1.0 / self.cols, 1.0 / self.rows, 0.0)
+
+    @property
+    def moving_atlas_uniform(self) -> tuple[float, float, float, float]:
+        """lights.glsl `u_atlas_moving`: the same of the moving texture."""
+        cols, rows = max(self.moving_cols, 1), max(self.moving_rows, 1)
+        return (float(cols), 1.0 / cols, 1.0 / rows, 0.0)
 
     def update(
         self,
@@ -263,7 +301,7 @@ class ShadowAtlas:
                 slots[light.id] = self._slot(light, first, full)
                 continue
             if moving == full or (not upgraded and self._keys.get(light.id) == key):
-                slots[light.id] = self._render(light, first, full, set(range(n)), idle)
+                slots[light.id] = self._render(light, first, full, set(range(n)), idle, first)
                 self._content[first : first + n] = [(key, k, full) for k in range(n)]
                 upgraded = upgraded or moving < full
                 continue
@@ -272,28 +310,41 @@ class ShadowAtlas:
                 faces = visible_faces(np.asarray(light.position, dtype=np.float64), frusta)
             pending.append((light, first, key, faces, idle))
         self._keys = keys
-        # moving tiles: when any must be drawn the texture is cleared whole, so every light
-        # on moving tiles draws the faces it needs again (a light waiting for its turn at
-        # full resolution while another moves: rare)
-        held = all(
-            self._moving[first + k] == (key, k)
-            for _, first, key, faces, _ in pending
-            for k in faces
-        )
-        if pending and not held:
-            if self.moving_texture is None:  # made when a light first moves
-                size = (self.cols * moving, self.rows * moving)
-                self.moving_texture, self._moving_fbo = self._depth_target(*size)
+        if not pending:
+            return slots
+        # moving tiles. Held where the moving texture has each such light's faces for its
+        # key. Lights all standing since they were drawn there (waiting for their turn at
+        # full resolution), some of whose faces are missing, are drawn again in the cells
+        # they had: a tile's texels depend on where in the texture it is rasterised, so
+        # those of a standing light stay as they were. Otherwise the texture is made for
+        # these lights' tiles side by side. Either way it is cleared whole, and each light
+        # draws the faces it needs.
+        recorded = {light.id: self._moving.get(light.id) for light, *_ in pending}
+        held = {
+            light.id: r
+            for light, _, key, _, _ in pending
+            if (r := recorded[light.id]) is not None and r[0] == key
+        }
+        standing = len(held) == len(pending)
+        if standing and all(faces <= held[light.id][2] for light, _, _, faces, _ in pending):
+            for light, *_ in pending:
+                slots[light.id] = self._slot(light, held[light.id][1], moving, True)
+            return slots
+        if standing:
+            cells = {light_id: r[1] for light_id, r in held.items()}
             self._moving_fbo.use()
             self._moving_fbo.clear(depth=1.0)
-            self._moving = [None] * len(self._moving)
+        else:
+            cells, used = {}, 0
+            for light, *_ in pending:
+                cells[light.id] = used
+                used += self._tiles(light)
+            self._moving_target(used)
+        self._moving = {}
         for light, first, key, faces, idle in pending:
-            if held:
-                slots[light.id] = self._slot(light, first, moving, True)
-                continue
-            slots[light.id] = self._render(light, first, moving, faces, idle)
-            for k in faces:
-                self._moving[first + k] = (key, k)
+            cell = cells[light.id]
+            slots[light.id] = self._render(light, cell, moving, faces, idle, first)
+            self._moving[light.id] = (key, cell, frozenset(faces))
         return slots
 
     def _key(self, light: AnyLight) -> tuple[Any, ...]:
@@ -339,10 +390,13 @@ class ShadowAtlas:
         resolution: int,
         faces: set[int],
         idle: NDArray[np.bool_],
+        atlas_tile: int,
     ) -> ShadowSlot:
-        """Render the tiles `faces` (indices among the light's tiles) of `light`, without
-        the supporting faces `idle` (`_idle`): into the atlas at full resolution, each tile
-        cleared first, otherwise into the moving texture (cleared whole by `update`)."""
+        """Render the tiles `faces` (indices among the light's tiles) of `light` from
+        `first_tile` on, without the supporting faces `idle` (`_idle`): into the atlas at
+        full resolution, each tile cleared first, otherwise into the moving texture
+        (cleared whole by `update`). `atlas_tile`: the light's first tile in the atlas,
+        whichever texture it is drawn into (it names the light's index buffer)."""
         anchor = self.gpu.anchor
         lp = np.asarray(light.position, dtype=np.float64)
         basis = photometric_frame(light.direction, light.roll)
@@ -369,7 +423,7 @@ class ShadowAtlas:
         prog, vao = self._program(paraboloid)
         count = -1
         if not paraboloid and (self.gpu.shadow_solids.any or idle.any()):
-            vao, count = self._occluders(first_tile, rel, prog, idle)
+            vao, count = self._occluders(atlas_tile, rel, prog, idle)
         prog["u_anchor_to_origin"].value = (0.0, 0.0, 0.0)
         if paraboloid:  # perspective tiles store window depth: no light position, no far
             prog["u_light"].value = tuple(rel.astype(np.float32))
@@ -379,7 +433,8 @@ class ShadowAtlas:
                 continue
             t = first_tile + k
             cell = self.cell_size(slot)
-            vp = ((t % self.cols) * cell, (t // self.cols) * cell, resolution, resolution)
+            cols = self.moving_cols if moving else self.cols
+            vp = ((t % cols) * cell, (t // cols) * cell, resolution, resolution)
             fbo.viewport = vp
             if not moving:
                 fbo.clear(depth=1.0, viewport=vp)

@@ -47,7 +47,8 @@ uniform vec2 u_ies_size;
 uniform sampler2DShadow u_shadow; // the atlas of square tiles
 uniform vec4 u_atlas;             // (columns, 1 / columns, 1 / rows, 0)
 #if defined MOVING_OF
-uniform sampler2DShadow u_shadow_moving;  // the moving lights' tiles, the atlas's layout
+uniform sampler2DShadow u_shadow_moving;  // the moving lights' tiles, side by side
+uniform vec4 u_atlas_moving;              // its layout, as u_atlas
 #endif
 
 // Visibility of light slot i from a receiver with unit normal n at v = light − receiver
@@ -97,9 +98,13 @@ float visibility(int i, vec3 v, vec3 n, float dist) {
         st = vec2(dot(dir, bx), dot(dir, by)) / (1.0 + fz);
     }
     // the tile's cell, and the 2×2 filter footprint kept inside the tile's texels
-    float row = floor((tile + 0.5) * u_atlas.y);
-    vec2 cell = vec2(tile - u_atlas.x * row, row);
-    vec2 uv = (cell + clamp(st * f.y + f.y, vec2(f.z), vec2(f.w))) * u_atlas.yz;
+    vec4 atlas = u_atlas;
+#if defined MOVING_OF
+    if (MOVING_OF(i)) atlas = u_atlas_moving;  // a constant per slot once written out
+#endif
+    float row = floor((tile + 0.5) * atlas.y);
+    vec2 cell = vec2(tile - atlas.x * row, row);
+    vec2 uv = (cell + clamp(st * f.y + f.y, vec2(f.z), vec2(f.w))) * atlas.yz;
 #if defined MOVING_OF
     // a constant per slot once the light loop is written out: one fetch is left
     if (MOVING_OF(i)) return texture(u_shadow_moving, vec3(uv, clamp(ref, 0.0, 1.0)));
