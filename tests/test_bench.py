@@ -120,3 +120,22 @@ def test_rows_on_the_camera_path_see_every_pose_of_it(
         # its error is that of the standing views' pose, which the reference is of
         assert 0.8 < r["within_1"] <= 1.0 and r["psnr_db"] > 20.0
     assert len(list(tmp_path.glob("capture_48x36*.npz"))) == PATH_POSES
+
+
+def test_a_dragged_light_moves_alone() -> None:
+    from andon.engine.bench import FULL_ROWS, moving_state
+    from andon.engine.demo import demo_state
+
+    base = demo_state(1.0)
+    (row,) = [r for r in FULL_ROWS if r.only]
+    assert row.moving and row.only in {light.id for light in base.lights}
+    for k in (1, 2):
+        state = moving_state(base, k, row.only)
+        for before, after in zip(base.lights, state.lights, strict=True):
+            assert (after.position != before.position) == (after.id == row.only)
+        assert state.version == base.version + k
+    # every light moves without it
+    assert all(
+        a.position != b.position
+        for a, b in zip(base.lights, moving_state(base, 1).lights, strict=True)
+    )

@@ -49,6 +49,8 @@ class Row:
     # the frames in which stopped lights enter the illuminance maps)
     cycle: int = 0
     path: bool = False
+    # moving rows: only the light of this id moves (an operator dragging one light)
+    only: str | None = None
 
 
 FULL_ROWS = (
@@ -96,6 +98,7 @@ FULL_ROWS = (
     Row("light masks per triangle (0.5 m grid), moving", {"light_reach": 0.5}, moving=True),
     Row("CG objects lit per pixel (no CG map), still", {"cg_map": False}),
     Row("default, lights moving 6 frames then still 6", {}, cycle=6),
+    Row("the table spot dragged, the other lights still", {}, moving=True, only="table-spot"),
     # an HMD's views change every frame; "× default" is then the price of that against the
     # rows above, whose views stand still
     Row("camera on its path, lights still", {}, path=True),
@@ -165,11 +168,14 @@ def targets(result: dict[str, Any]) -> list[dict[str, Any]]:
     return verdicts
 
 
-def moving_state(base: LightingState, k: int) -> LightingState:
-    """`base` with every light moved a little along a circle (frame k): a new state each
-    frame, so shadow maps and the illuminance map must follow."""
+def moving_state(base: LightingState, k: int, only: str | None = None) -> LightingState:
+    """`base` with every light (or only the light `only`) moved a little along a circle
+    (frame k): a new state each frame, so shadow maps and the illuminance map must follow."""
     lights = []
     for i, light in enumerate(base.lights):
+        if only is not None and light.id != only:
+            lights.append(light)
+            continue
         a = 0.2 * k + i
         offset = np.array([0.03 * math.cos(a), 0.03 * math.sin(a), 0.0])
         lights.append(light.model_copy(update={"position": tuple(np.add(light.position, offset))}))
@@ -436,7 +442,7 @@ class Bench:
                 last = k if (k // row.cycle) % 2 == 0 else (k // row.cycle) * row.cycle - 1
                 s = moving_state(state, last + 1).model_copy(update={"version": k})
             elif row.moving:
-                s = moving_state(state, k + 1)
+                s = moving_state(state, k + 1, row.only)
             else:
                 s = state.model_copy(update={"version": k})
             return list(engine.relight(views, s))
@@ -481,6 +487,7 @@ class Bench:
             "lights_moving": row.moving,
             "cycle_frames": row.cycle,
             "camera_path": row.path,
+            "moving_light": row.only,
             "psnr_db": float(min(err)),
             "within_1": float(min(within)),
             "stages_ms": {k: float(np.median(v)) for k, v in stages.items()},
