@@ -4,7 +4,6 @@ explained as a geometric edge or a shadow-map edge (`andon.engine.agreement`).""
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
@@ -17,9 +16,8 @@ from andon.engine.agreement import compare
 from andon.engine.bundle import load_bundle
 from andon.engine.geometry import Intrinsics, Pose, look_at
 from andon.engine.gl import GlContext, GlEngine, GpuSettings
-from andon.engine.gl.engine import frames_until_cached
 from andon.engine.gl.glare_pass import glare_plan
-from andon.engine.gl.shadows import UPGRADE_TILES
+from andon.engine.gl.illum_map import frames_until_cached
 from andon.engine.glare import sigma_pixels
 from andon.engine.lighting import (
     BakedLightState,
@@ -588,18 +586,14 @@ def test_still_lights_reuse_their_shadow_tiles(gl: GlContext, make_bundle: Bundl
     with GlEngine(bundle, context=gl) as engine:
         engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot)))
         assert engine.stats.shadow_tiles_rendered == 7  # a cube map and a spot tile
-        # still now: full resolution, UPGRADE_TILES a frame, one light at a time
-        settle = math.ceil(6 / UPGRADE_TILES) + 1
-        for version in range(1, settle + 1):
+        for version in (1, 2):  # still now: full resolution, one light a frame
             engine.relight(
                 [View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=version)
             )
-        state = LightingState(lights=(point, spot), version=settle + 1)
-        engine.relight([View(img, INTR, DOWN)], state)
+        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, spot), version=3))
         assert engine.stats.shadow_tiles_rendered == 0
         moved = spot.model_copy(update={"position": (-1.0, 0.1, 1.5)})
-        state = LightingState(lights=(point, moved), version=settle + 2)
-        engine.relight([View(img, INTR, DOWN)], state)
+        engine.relight([View(img, INTR, DOWN)], LightingState(lights=(point, moved), version=4))
         assert engine.stats.shadow_tiles_rendered == 1
         assert engine.stats.variant["HAS_SHADOWS"] is True
         engine.relight(
@@ -608,12 +602,9 @@ def test_still_lights_reuse_their_shadow_tiles(gl: GlContext, make_bundle: Bundl
         )
         assert engine.stats.variant["HAS_SHADOWS"] is False
         assert engine.stats.glare is False
-    # two lights stopping together get their full-resolution tiles on successive frames,
-    # the cube map's UPGRADE_TILES a frame
-    whole, rest = divmod(6, UPGRADE_TILES)
-    upgrades = [UPGRADE_TILES] * whole + [rest] * (rest > 0)
+    # two lights stopping together get their full-resolution tiles on successive frames
     with GlEngine(bundle, context=gl) as engine:
-        for version, tiles in enumerate([7, *upgrades, 1, 0]):
+        for version, tiles in ((0, 7), (1, 6), (2, 1), (3, 0)):
             state = LightingState(lights=(point, spot), version=version)
             engine.relight([View(img, INTR, DOWN)], state)
             assert engine.stats.shadow_tiles_rendered == tiles

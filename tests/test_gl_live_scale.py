@@ -14,7 +14,7 @@ from andon.engine.agreement import compare
 from andon.engine.bundle import load_bundle
 from andon.engine.geometry import Intrinsics, look_at
 from andon.engine.gl import GlContext, GlEngine, GpuSettings
-from andon.engine.gl.engine import frames_until_cached
+from andon.engine.gl.illum_map import frames_until_cached
 from andon.engine.lighting import Emitter, LightingState, PointLight, SpotLight
 from andon.engine.reference import ReferenceRelighter, View
 from tests.conftest import BundleMaker, box, plane

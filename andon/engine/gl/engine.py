@@ -42,7 +42,7 @@ from andon.engine.gl.cameras import (
 from andon.engine.gl.context import GlContext
 from andon.engine.gl.forward import ForwardPath
 from andon.engine.gl.glare_pass import GlarePass
-from andon.engine.gl.illum_map import ILLUM_MAP_STILL_FRAMES, MAP_BANDS, IlluminanceMap
+from andon.engine.gl.illum_map import ILLUM_MAP_STILL_FRAMES, IlluminanceMap
 from andon.engine.gl.reach import band_maxima
 from andon.engine.gl.scene_gpu import (
     CLOSED_TABLE_KNOTS,
@@ -51,7 +51,7 @@ from andon.engine.gl.scene_gpu import (
     piecewise_linear_glsl,
 )
 from andon.engine.gl.shaders import build_program, members
-from andon.engine.gl.shadows import UPGRADE_TILES, ShadowAtlas
+from andon.engine.gl.shadows import ShadowAtlas
 from andon.engine.glare import sigma_pixels
 from andon.engine.lighting import Emitter, LightingState, SpotLight
 from andon.engine.photometry import IES_ANGLE_TOLERANCE
@@ -77,17 +77,6 @@ TEXTURE_UNITS = {
     "u_live": 11,
     "u_shadow_moving": 12,
 }
-
-
-def frames_until_cached(lights: int) -> int:
-    """Frames of one unchanged state, counted from its first, after which `lights` lights
-    that the rule serves from the illuminance maps all are: each is ready once it has been
-    the same for ILLUM_MAP_STILL_FRAMES frames and its full-resolution shadow tiles are
-    drawn (UPGRADE_TILES a frame, one light at a time: a cube map's over three frames; a
-    later light's while the maps before it are drawn), and they enter one at a time, each
-    light's maps drawn over MAP_BANDS frames. Exact when the first light has a cube map."""
-    upgrade = math.ceil(6 / UPGRADE_TILES) - 1
-    return ILLUM_MAP_STILL_FRAMES - 1 + upgrade + lights * MAP_BANDS
 
 
 def _slot_defines(

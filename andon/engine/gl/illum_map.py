@@ -50,6 +50,14 @@ _MAX_MITER = 3.0
 RenderOne = Callable[[str, Any], dict[str, Any]]
 
 
+def frames_until_cached(lights: int) -> int:
+    """Frames of one unchanged state, counted from its first, after which `lights` lights
+    that the rule serves from the maps all are: each is ready after ILLUM_MAP_STILL_FRAMES
+    (its full-resolution shadow tiles come one light a frame, sooner), and they enter one
+    at a time, each map drawn over MAP_BANDS frames."""
+    return ILLUM_MAP_STILL_FRAMES - 1 + lights * MAP_BANDS
+
+
 def padded_rows(
     rows: NDArray[np.float32], size: tuple[int, int], pad: float = PAD_TEXELS
 ) -> NDArray[np.float32]:

@@ -12,8 +12,7 @@ quantity for its kind and compares it with hardware 2×2 filtering (one `sampler
 fetch). Tiles are rendered relative to the scene anchor and re-rendered only when their
 light's position, aim or cone changed: a still light costs nothing per frame. A light that
 changed is rendered at `shadow_moving_resolution` (cheaper, softer edges while it moves);
-once it is unchanged its tiles are rendered again at full resolution, `UPGRADE_TILES` a
-frame and one light at a time, the light staying on its moving tiles until all are drawn.
+once it is unchanged its tiles are rendered again at full resolution, one light a frame.
 Tiles at the moving resolution live in a texture of their own, cleared whole whenever one of
 them is drawn — then every light on moving tiles draws its own again —, since a software
 rasteriser clears a scissored tile by drawing it but a whole texture as memory. So that
@@ -60,8 +59,6 @@ SHADOW_SPOT, SHADOW_CUBE, SHADOW_PARABOLOID = 1, 2, 3
 SHADOW_NEAR_RATIO = 1e-3
 # moving textures of different layouts kept allocated (which lights move changes)
 MOVING_TARGETS_KEPT = 2
-# full-resolution tiles drawn a frame for a light that stopped (a cube map: three frames)
-UPGRADE_TILES = 2
 # the spot's map covers its outer cone plus this margin, so the cone edge is never clamped
 SPOT_MARGIN_DEG = 2.0
 # a cube face counts as seen when a frustum reaches within this slope of it (the receivers'
@@ -287,10 +284,9 @@ class ShadowAtlas:
         full = self.res
         moving = self._moving_res
         keys = {}
-        # first the lights whose full-resolution tiles hold them; a light that stood still
-        # since the last frame gets them, UPGRADE_TILES a frame and one light at a time
-        # (lights stopping together, or a cube map's six tiles, make no slow frame), and
-        # stays on its moving tiles until they are all drawn; the others take moving tiles
+        # first the lights whose full-resolution tiles hold them, or that stood still since
+        # the last frame and get them now (one light a frame, so that lights stopping
+        # together do not make one slow frame); the others take moving tiles
         pending: list[tuple[AnyLight, int, Any, set[int], NDArray[np.bool_]]] = []
         upgraded = False
         tile = 0
@@ -304,20 +300,11 @@ class ShadowAtlas:
             if self._content[first : first + n] == [(key, k, full) for k in range(n)]:
                 slots[light.id] = self._slot(light, first, full)
                 continue
-            if moving == full:
+            if moving == full or (not upgraded and self._keys.get(light.id) == key):
                 slots[light.id] = self._render(light, first, full, set(range(n)), idle, first)
                 self._content[first : first + n] = [(key, k, full) for k in range(n)]
+                upgraded = upgraded or moving < full
                 continue
-            if not upgraded and self._keys.get(light.id) == key:
-                todo = [k for k in range(n) if self._content[first + k] != (key, k, full)]
-                batch = todo[:UPGRADE_TILES]
-                self._render(light, first, full, set(batch), idle, first)
-                for k in batch:
-                    self._content[first + k] = (key, k, full)
-                upgraded = True
-                if len(batch) == len(todo):
-                    slots[light.id] = self._slot(light, first, full)
-                    continue
             faces = set(range(n))
             if frusta is not None and n == 6:
                 faces = visible_faces(np.asarray(light.position, dtype=np.float64), frusta)
