@@ -17,7 +17,6 @@ from andon.engine.bundle import load_bundle
 from andon.engine.geometry import Intrinsics, Pose, look_at
 from andon.engine.gl import GlContext, GlEngine, GpuSettings
 from andon.engine.gl.glare_pass import glare_plan
-from andon.engine.gl.illum_map import frames_until_cached
 from andon.engine.glare import sigma_pixels
 from andon.engine.lighting import (
     BakedLightState,
@@ -769,7 +768,7 @@ def test_frames_served_from_the_maps_skip_the_pre_pass_and_match_it(
     two = GlEngine(bundle, GpuSettings(depth_prepass="always"), context=gl)
     with one, two:
         prepassed = []
-        for k in range(frames_until_cached(3)):  # the lights enter the maps one at a time
+        for k in range(8):  # the lights enter the maps one a frame
             s = state.model_copy(update={"version": k})
             a, b = one.relight(views, s), two.relight(views, s)
             prepassed.append(one.stats.depth_prepass)
@@ -857,8 +856,7 @@ def test_illuminance_map_serves_still_lights_and_moving_ones_per_pixel(
     exact = GlEngine(bundle, GpuSettings(illum_map=False), context=gl)
     cached = GlEngine(bundle, GpuSettings(illum_map_resolution=1024), context=gl)
     with exact, cached:
-        times = 1.0 + 0.1 * np.arange(frames_until_cached(2) + 1)
-        for k, t in enumerate(times):  # the fairy moves, the rest stand still
+        for k, t in enumerate((1.0, 1.1, 1.2, 1.3)):  # the fairy moves, the rest stand still
             state = demo_state(t, version=k)
             fast = cached.relight(views, state)
             stats = cached.stats
@@ -870,7 +868,7 @@ def test_illuminance_map_serves_still_lights_and_moving_ones_per_pixel(
             # 1024² texels (~7 mm) blur shadow and cone edges, at 160×120 mostly the lattice's
             # contact shadows: measured 0.945 of pixels within 1 code value
             assert (d <= 1).mean() >= 0.93 and d.mean() < 0.6
-        moved = demo_state(times[-1] + 0.1, version=len(times))  # the fairy moves on too
+        moved = demo_state(1.4, version=9)  # the fairy moves on too
         spot = moved.light("table-spot").model_copy(update={"intensity": 500.0})
         lights = tuple(spot if x.id == "table-spot" else x for x in moved.lights)
         cached.relight(views, moved.model_copy(update={"lights": lights}))
@@ -898,7 +896,7 @@ def test_lights_that_stop_together_settle_to_full_resolution_shadows_and_maps(
     with moved, still:
         for k in (1, 2, 3):  # every light moves, then all stop at once
             moved.relight(views, moving_state(demo_state(1.0), k))
-        for k in range(frames_until_cached(3) + 1):
+        for k in range(10):
             a = moved.relight(views, final.model_copy(update={"version": 10 + k}))
             b = still.relight(views, final.model_copy(update={"version": 10 + k}))
         assert moved.stats.shadow_tiles_rendered == 0 and moved.stats.illum_map_renders == 0
@@ -1028,60 +1026,11 @@ def test_illuminance_map_of_a_smooth_light_matches_per_pixel(
     view = View(img, INTR, DOWN)
     with GlEngine(bundle, GpuSettings(illum_map_resolution=512), context=gl) as engine:
         first = engine.relight([view], state)[0]
-        # per pixel while its map is drawn, band by band
-        for k in range(1, frames_until_cached(1)):
-            second = engine.relight([view], state.model_copy(update={"version": k}))[0]
-            assert engine.stats.lights_cached == (k == frames_until_cached(1) - 1)
+        assert engine.stats.lights_cached == 0
+        second = engine.relight([view], state.model_copy(update={"version": 1}))[0]
+        assert engine.stats.lights_cached == 1
     d = np.abs(first.astype(int) - second.astype(int))
     assert (d.max(-1) <= 1).mean() >= 0.999 and d.max() <= 2
-
-
-def test_a_map_drawn_in_bands_is_the_map_drawn_whole(
-    gl: GlContext, make_bundle: BundleMaker, monkeypatch: pytest.MonkeyPatch
-) -> None:
-    """A light's map is drawn a band a frame, the light per pixel meanwhile; once whole
-    it is the map drawn in one pass, texel for texel, and so is the frame."""
-    import andon.engine.gl.illum_map as illum_map
-
-    v, f = plane(4.0)
-    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
-    scene = make_bundle(
-        {"floor.ply": (v, f), "block.ply": box((-0.3, -0.2, 0.0), (0.1, 0.2, 0.5))},
-        lightmap_uv="uv.npy",
-    )
-    np.save(scene.parent / "uv.npy", np.concatenate([uv, np.zeros((12, 3, 2), np.float32)]))
-    bundle = load_bundle(scene)
-    state = LightingState(
-        lights=(
-            PointLight(id="p", position=(0.5, 0.3, 1.2), intensity=90.0),
-            SpotLight(id="s", position=(-1.0, -0.5, 1.8), direction=(1, 0.5, -1.5), intensity=200),
-        )
-    )
-    view = View(np.full((INTR.height, INTR.width, 3), 60, np.uint8), INTR, DOWN)
-    settings = GpuSettings(illum_map_resolution=256)
-
-    def settle(engine: GlEngine) -> tuple[list[int], np.ndarray, np.ndarray]:
-        cached = []
-        for k in range(frames_until_cached(2)):
-            out = engine.relight([view], state.model_copy(update={"version": k}))[0]
-            cached.append(engine.stats.lights_cached)
-        assert engine.illum is not None
-        return cached, out, np.frombuffer(engine.illum.sum.read(), np.float32)
-
-    with GlEngine(bundle, settings, context=gl) as engine:
-        cached, out, banded = settle(engine)
-    bands = illum_map.MAP_BANDS
-    assert bands > 1
-    # ready at frame ILLUM_MAP_STILL_FRAMES - 1, whole MAP_BANDS frames later, then the next
-    first = frames_until_cached(1) - 1
-    assert cached[:first] == [0] * first and cached[first : first + bands] == [1] * bands
-    assert cached[-1] == 2
-    monkeypatch.setattr(illum_map, "MAP_BANDS", 1)
-    with GlEngine(bundle, settings, context=gl) as engine:
-        _, whole_out, whole = settle(engine)
-    assert banded.max() > 0.0
-    np.testing.assert_array_equal(banded, whole)
-    np.testing.assert_array_equal(out, whole_out)
 
 
 def test_a_chart_per_triangle_keeps_cells_apart_and_corners_inside() -> None:
@@ -1173,7 +1122,7 @@ def test_cg_objects_read_still_lights_from_their_chart_per_triangle(
         GlEngine(bundle, context=gl) as cached,
         GlEngine(bundle, GpuSettings(illum_map=False), context=gl) as exact,
     ):
-        for k in range(frames_until_cached(2)):
+        for k in range(4):
             fast = cached.relight([view], state.model_copy(update={"version": k}))[0]
         assert cached.stats.lights_cached == 2 and cached.stats.variant["CACHED_CG"]
         slow = exact.relight([view], state)[0]

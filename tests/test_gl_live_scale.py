@@ -14,7 +14,6 @@ from andon.engine.agreement import compare
 from andon.engine.bundle import load_bundle
 from andon.engine.geometry import Intrinsics, look_at
 from andon.engine.gl import GlContext, GlEngine, GpuSettings
-from andon.engine.gl.illum_map import frames_until_cached
 from andon.engine.lighting import Emitter, LightingState, PointLight, SpotLight
 from andon.engine.reference import ReferenceRelighter, View
 from tests.conftest import BundleMaker, box, plane
@@ -77,7 +76,7 @@ def test_still_lights_need_no_reduced_pass(gl: GlContext, tmp_path: Path) -> Non
     reduced = GlEngine(bundle, GpuSettings(live_scale=2), context=gl)
     default = GlEngine(bundle, GpuSettings(), context=gl)
     with reduced, default:
-        for k in range(frames_until_cached(2)):
+        for k in range(3):
             a = reduced.relight(views, state.model_copy(update={"version": k}))
             b = default.relight(views, state.model_copy(update={"version": k}))
         assert reduced.stats.lights_cached == reduced.stats.lights_used > 0

@@ -483,14 +483,10 @@ class GlEngine:
             if c >= ILLUM_MAP_STILL_FRAMES
             and (i not in shadow_slots or shadow_slots[i].resolution == self.shadows.res)
         ]
-        # at most one light enters the maps at a time, its map drawn in bands over a few
-        # frames (lights that stop together do not make one slow frame); the others stay
-        # per pixel until their turn
-        illum = self.illum
-        chosen = [x for x in ready if illum.holds(*x)]
-        entering = [x for x in ready if not illum.holds(*x)]
-        entering.sort(key=lambda x: not illum.drawing(*x))  # the one begun first
-        chosen += entering[:1]
+        # at most one light enters the maps a frame (lights that stop together do not make
+        # one slow frame); the others stay per pixel until their turn
+        chosen = [x for x in ready if self.illum.holds(*x)]
+        chosen += [x for x in ready if not self.illum.holds(*x)][:1]
         by_id = {x.id: x for x in lights}
         before = self.illum.renders + (self.cg_illum.renders if self.cg_illum else 0)
 
@@ -525,16 +521,10 @@ class GlEngine:
         self.illum.update(chosen, render_one, baked)
         if self.cg_illum is not None:
             self.cg_illum.update(chosen, render_one)
-        # served from the maps: the lights whose maps are whole (in both)
-        served = [
-            x
-            for x in chosen
-            if self.illum.holds(*x) and (self.cg_illum is None or self.cg_illum.holds(*x))
-        ]
-        stats.lights_cached = len(served)
+        stats.lights_cached = len(chosen)
         after = self.illum.renders + (self.cg_illum.renders if self.cg_illum else 0)
         stats.illum_map_renders = after - before
-        return {i for i, _ in served}
+        return {i for i, _ in chosen}
 
     def _sync(self) -> float:
         if self.settings.profile:

@@ -13,10 +13,7 @@ Everything stays on the GPU: a light's map is its texels pass, padded by drawing
 triangle again grown by `PAD_TEXELS` in uv (positions extrapolated along the triangle's own
 plane) behind the triangles themselves, so bilinear lookups at chart borders read the light
 just outside the border rather than black; sums are additive passes. No read-back, so a
-light that stops costs a few milliseconds, not a stall; and its map is drawn in
-`MAP_BANDS` bands of the atlas on successive frames (each scissored, cleared and padded on
-its own), the light staying per pixel until the last, so that no frame pays for a whole
-map (the demo's surface map ≈ 7–11 ms at once).
+light that stops costs a few milliseconds, not a stall.
 
 The rule (GpuSettings.illum_map): a light is served from the maps once its position, aim,
 cone, intensity and colour have been the same for `ILLUM_MAP_STILL_FRAMES` frames in a row,
@@ -39,23 +36,12 @@ from andon.engine.gl.shaders import build_program
 from andon.engine.lightmap import barycentric_2d
 
 ILLUM_MAP_STILL_FRAMES = 2
-# a light's map is drawn in this many bands of the atlas, one a frame: the frame a light
-# enters the maps in pays a band, not the whole map (the light stays per pixel until then)
-MAP_BANDS = 4
 # texels by which each triangle is grown around its chart (covers a bilinear footprint)
 PAD_TEXELS = 2.0
 # a grown corner moves at most this many pads (sharp corners would otherwise spike)
 _MAX_MITER = 3.0
 
 RenderOne = Callable[[str, Any], dict[str, Any]]
-
-
-def frames_until_cached(lights: int) -> int:
-    """Frames of one unchanged state, counted from its first, after which `lights` lights
-    that the rule serves from the maps all are: each is ready after ILLUM_MAP_STILL_FRAMES
-    (its full-resolution shadow tiles come one light a frame, sooner), and they enter one
-    at a time, each map drawn over MAP_BANDS frames."""
-    return ILLUM_MAP_STILL_FRAMES - 1 + lights * MAP_BANDS
 
 
 def padded_rows(
@@ -114,8 +100,6 @@ class IlluminanceMap:
         rows = gpu.rows[self._first : self._first + self._count]
         self._grown = ctx.buffer(padded_rows(rows, size).tobytes())
         self._maps: dict[str, tuple[Any, Any, Any]] = {}  # id -> (key, texture, fbo)
-        # maps being drawn: id -> (key, texture, fbo, bands drawn)
-        self._drawing: dict[str, tuple[Any, Any, Any, int]] = {}
         self._spare: list[tuple[Any, Any]] = []
         self._programs: dict[tuple[Any, ...], tuple[Any, Any, Any]] = {}
         self._depth = ctx.depth_renderbuffer(size)
@@ -143,25 +127,19 @@ class IlluminanceMap:
             self._programs[key] = (prog, vao, grown)
         return self._programs[key]
 
-    def _band(self, band: int) -> tuple[int, int, int, int]:
-        """The rectangle (x, y, width, height) of the atlas that band `band` covers."""
-        h = self.size[1]
-        y0, y1 = band * h // MAP_BANDS, (band + 1) * h // MAP_BANDS
-        return (0, y0, self.size[0], y1 - y0)
-
-    def _draw_band(
-        self, light_id: str, render_one: RenderOne, tex: Any, fbo: Any, band: int
-    ) -> None:
-        """Draw band `band` of the map of `light_id` into `fbo` (whose texture is `tex`)."""
+    def _render(self, light_id: str, render_one: RenderOne) -> tuple[Any, Any]:
+        if self._spare:
+            tex, fbo = self._spare.pop()
+        else:
+            tex = self._texture()
+            fbo = self.ctx.framebuffer([tex], self._depth)
         defines = render_one(light_id, None)
         prog, vao, grown = self._program(defines)
         render_one(light_id, prog)
         ctx = self.ctx
-        rect = self._band(band)
         fbo.use()
         fbo.viewport = (0, 0, *self.size)
-        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0, viewport=rect)
-        fbo.scissor = rect
+        fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         ctx.enable(ctx.DEPTH_TEST)
         ctx.depth_func = "<"
         ctx.disable(ctx.CULL_FACE)
@@ -172,39 +150,13 @@ class IlluminanceMap:
         vao.render(first=self._first, vertices=self._count)
         prog["u_depth"].value = 0.5
         grown.render()
-        fbo.scissor = None
-
-    def _advance(self, light_id: str, key: Any, render_one: RenderOne) -> bool:
-        """Draw the next band of the map of `light_id` for `key`; True once it is whole."""
-        drawing = self._drawing.pop(light_id, None)
-        if drawing is not None and drawing[0] == key:
-            _, tex, fbo, band = drawing
-        else:
-            if drawing is not None:
-                self._spare.append(drawing[1:3])
-            if self._spare:
-                tex, fbo = self._spare.pop()
-            else:
-                tex = self._texture()
-                fbo = self.ctx.framebuffer([tex], self._depth)
-            band = 0
-        self._draw_band(light_id, render_one, tex, fbo, band)
-        if band + 1 < MAP_BANDS:
-            self._drawing[light_id] = (key, tex, fbo, band + 1)
-            return False
-        self._maps[light_id] = (key, tex, fbo)
         self.renders += 1
-        return True
+        return tex, fbo
 
     def holds(self, light_id: str, key: Any) -> bool:
-        """Whether the map of `light_id` is held, whole, for exactly `key`."""
+        """Whether the map of `light_id` is held for exactly `key`."""
         held = self._maps.get(light_id)
         return held is not None and held[0] == key
-
-    def drawing(self, light_id: str, key: Any) -> bool:
-        """Whether the map of `light_id` for `key` is part drawn (more bands to come)."""
-        part = self._drawing.get(light_id)
-        return part is not None and part[0] == key
 
     def update(
         self,
@@ -212,10 +164,9 @@ class IlluminanceMap:
         render_one: RenderOne,
         baked: tuple[Any, NDArray[np.float32]] | None = None,
     ) -> Any:
-        """Make the sum texture hold the lights `cached` ((id, key) pairs) whose maps are
-        whole — those not held yet get their next band drawn (`holds` says which are) —,
-        plus, when given, `baked` = (key, gains (n_baked, 3)): the scene's baked lightmaps
-        (as `SceneGpu.update_baked` last uploaded them) times their gains, re-summed only
+        """Make the sum texture hold exactly the lights `cached` ((id, key) pairs), plus,
+        when given, `baked` = (key, gains (n_baked, 3)): the scene's baked lightmaps (as
+        `SceneGpu.update_baked` last uploaded them) times their gains, re-summed only
         when the key changed. `render_one(light_id, program)` sets a program's uniforms and
         textures for one light (positions relative to the scene anchor) and returns the
         program's defines. Returns the sum texture."""
@@ -224,12 +175,10 @@ class IlluminanceMap:
             if wanted.get(light_id) != self._maps[light_id][0]:
                 _, tex, fbo = self._maps.pop(light_id)
                 self._spare.append((tex, fbo))
-        for light_id in list(self._drawing):  # a part-drawn map for a key no longer wanted
-            if wanted.get(light_id) != self._drawing[light_id][0]:
-                self._spare.append(self._drawing.pop(light_id)[1:3])
         added = []
         for light_id, key in cached:
-            if light_id not in self._maps and self._advance(light_id, key, render_one):
+            if light_id not in self._maps:
+                self._maps[light_id] = (key, *self._render(light_id, render_one))
                 added.append(light_id)
         held = tuple((i, self._maps[i][0]) for i in sorted(self._maps))
         baked_key = None if baked is None else baked[0]
@@ -294,12 +243,10 @@ class IlluminanceMap:
                 extra[1].release()
                 extra[0].release()
         maps = [(t, f) for _, t, f in self._maps.values()] + self._spare
-        maps += [(t, f) for _, t, f, _ in self._drawing.values()]
         for tex, fbo in maps:
             fbo.release()
             tex.release()
         self._maps.clear()
-        self._drawing.clear()
         self._spare.clear()
         self._sum_fbo.release()
         self.sum.release()
