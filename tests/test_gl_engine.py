@@ -472,6 +472,53 @@ def test_shadows_agree_away_from_shadow_edges(gl: GlContext, make_bundle: Bundle
         assert_agrees(run_both(gl, scene, state, settings=settings), 0.99)
 
 
+def test_textures_are_copied_as_memory_where_asked(gl: GlContext) -> None:
+    """The copy that clears atlas tiles: all of the source at the offset, nothing else."""
+    ctx = gl.ctx
+    src, dst = ctx.depth_texture((8, 4)), ctx.depth_texture((32, 16))
+    a, b = ctx.framebuffer(depth_attachment=src), ctx.framebuffer(depth_attachment=dst)
+    try:
+        a.clear(depth=1.0)
+        b.clear(depth=0.25)
+        assert gl.copy_texture(src, dst, 16, 8)  # OpenGL 4.5 here: the fast path is in use
+        got = np.frombuffer(dst.read(), np.float32).reshape(16, 32)
+    finally:
+        gl.park()
+        for x in (a, b, src, dst):
+            x.release()
+    want = np.full((16, 32), 0.25, np.float32)
+    want[8:12, 16:24] = 1.0
+    np.testing.assert_allclose(got, want, atol=1e-6)
+
+
+def test_a_shadow_tile_taken_over_by_another_light_holds_nothing_of_the_first(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """Atlas tiles go to the lights in order: when the first leaves, the next one's
+    full-resolution tiles are cleared before it draws into them (by copying a cleared tile
+    over them), so its frame is that of an engine that never saw the first."""
+    scene = make_bundle(
+        {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}
+    )
+    bundle = load_bundle(scene)
+    view = View(np.full((INTR.height, INTR.width, 3), 90, np.uint8), INTR, DOWN)
+    first = PointLight(id="a", position=(-0.3, 0.2, 1.4), intensity=80.0)
+    second = PointLight(id="b", position=(0.3, -0.1, 1.6), intensity=80.0)
+    with GlEngine(bundle, context=gl) as seen, GlEngine(bundle, context=gl) as fresh:
+        for version in range(4):  # the first light settles at full resolution
+            seen.relight([view], LightingState(lights=(first,), version=version))
+        for version in range(4, 8):  # the second takes its tiles and settles there
+            state = LightingState(lights=(second,), version=version)
+            got = seen.relight([view], state)[0]
+            want = fresh.relight([view], state)[0]
+        assert seen.stats.shadow_tiles_rendered == 0  # at full resolution by now
+        np.testing.assert_array_equal(got, want)
+    # and both are right: the shadows of the second light alone
+    ref = ReferenceRelighter(bundle)
+    (exact,) = ref.relight([view], state)
+    assert_agrees([(got, compare(got, exact, view, state, ref), view)], 0.99)
+
+
 @pytest.mark.parametrize("scale", [0.01, 100.0])
 def test_shadow_acne_and_leaks_at_1_cm_and_100_m(
     gl: GlContext, make_bundle: BundleMaker, scale: float

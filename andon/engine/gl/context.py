@@ -27,11 +27,13 @@ REQUIRED_GL = 330
 
 
 @functools.cache
-def _gl_entry(backend: str, *names: str) -> Callable[[], None] | None:
-    """The first of the GL entry points `names` (each taking no argument) of the calling
-    thread's current context, looked up through EGL (an entry point dispatches per thread,
-    so one lookup serves every context) and called through ctypes, which releases the
-    interpreter lock for the call; None where none can be."""
+def _gl_entry(
+    backend: str, *names: str, argtypes: tuple[Any, ...] = ()
+) -> Callable[..., None] | None:
+    """The first of the GL entry points `names` (each taking `argtypes`, ctypes types) of
+    the calling thread's current context, looked up through EGL (an entry point dispatches
+    per thread, so one lookup serves every context) and called through ctypes, which
+    releases the interpreter lock for the call; None where none can be."""
     if backend != "egl":
         return None
     try:
@@ -44,7 +46,7 @@ def _gl_entry(backend: str, *names: str) -> Callable[[], None] | None:
     for name in names:
         address = lookup(name.encode())
         if address:
-            return ctypes.CFUNCTYPE(None)(address)
+            return ctypes.CFUNCTYPE(None, *argtypes)(address)
     return None
 
 
@@ -101,6 +103,18 @@ class GlContext:
         if "GL_NV_texture_barrier" in self.ctx.extensions:
             names.append("glTextureBarrierNV")
         self._barrier = _gl_entry(backend, *names) if names else None
+        # OpenGL 4.3 core or ARB_copy_image: texel copies between textures, as memory
+        copy = self.ctx.version_code >= 430 or "GL_ARB_copy_image" in self.ctx.extensions
+        uint, int_ = ctypes.c_uint, ctypes.c_int
+        self._copy = (
+            _gl_entry(
+                backend,
+                "glCopyImageSubData",
+                argtypes=(uint, uint, int_, int_, int_, int_) * 2 + (int_, int_, int_),
+            )
+            if copy
+            else None
+        )
         # A framebuffer that outlives every engine: bound before an engine releases its own,
         # since moderngl re-binds the last framebuffer after creating one, and re-binding a
         # deleted one is GL_INVALID_OPERATION.
@@ -122,6 +136,18 @@ class GlContext:
             self._finish()
         else:
             self.ctx.finish()
+
+    def copy_texture(self, source: Any, target: Any, x: int, y: int) -> bool:
+        """Copy all of 2D texture `source` (a moderngl texture) into `target` at texel
+        (x, y), as memory (OpenGL 4.3 glCopyImageSubData; the formats must match). False,
+        copying nothing, where the GL has no such copy. Owner thread only."""
+        self.check_thread()
+        if self._copy is None:
+            return False
+        w, h = source.size
+        texture_2d = 0x0DE1
+        self._copy(source.glo, texture_2d, 0, 0, 0, 0, target.glo, texture_2d, 0, x, y, 0, w, h, 1)
+        return True
 
     @property
     def has_texture_barrier(self) -> bool:

@@ -221,7 +221,7 @@ class GlEngine:
         self.bundle = bundle
         self.scene = bundle.scene
         self.gpu = SceneGpu(self.ctx, bundle, self.settings)
-        self.shadows = ShadowAtlas(self.ctx, self.gpu, self.settings)
+        self.shadows = ShadowAtlas(self.ctx, self.gpu, self.settings, self.gl.copy_texture)
         self.glare = GlarePass(self.ctx, self.settings, self.gl.wait, self.gl.texture_barrier)
         self.forward = ForwardPath(
             self.ctx,

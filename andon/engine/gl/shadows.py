@@ -29,6 +29,7 @@ inside of (supporting.py).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -143,10 +144,22 @@ def _view(rows: NDArray[np.float64], eye: NDArray[np.float64]) -> NDArray[np.flo
 
 
 class ShadowAtlas:
-    """The depth atlas and the per-light cache. Owned by the engine on its GL thread."""
+    """The depth atlas and the per-light cache. Owned by the engine on its GL thread.
+    `copy_texture` (GlContext.copy_texture) clears an atlas tile by copying a cleared one
+    over it, as memory: llvmpipe clears a scissored part of a texture by drawing over it,
+    ≈ 6× slower (a 1024² tile: 2.4 ms against 0.4 ms); None, or a GL without the copy:
+    the scissored clear."""
 
-    def __init__(self, ctx: Any, gpu: SceneGpu, settings: GpuSettings) -> None:
+    def __init__(
+        self,
+        ctx: Any,
+        gpu: SceneGpu,
+        settings: GpuSettings,
+        copy_texture: Callable[[Any, Any, int, int], bool] | None = None,
+    ) -> None:
         self.ctx = ctx
+        self._copy_texture = copy_texture
+        self._blank: tuple[Any, Any] | None = None  # a cleared tile and its framebuffer
         self.gpu = gpu
         self.settings = settings
         self.res = settings.shadow_resolution
@@ -236,7 +249,21 @@ class ShadowAtlas:
         self._moving_fbo.use()
         self._moving_fbo.clear(depth=1.0)
 
+    def _clear_tile(self, viewport: tuple[int, int, int, int]) -> None:
+        """Clear the atlas's tile at `viewport` to the far depth."""
+        if self._copy_texture is not None:
+            if self._blank is None:
+                self._blank = self._depth_target(self.res, self.res)
+                self._blank[1].clear(depth=1.0)
+            if self._copy_texture(self._blank[0], self.texture, viewport[0], viewport[1]):
+                return
+        self.fbo.clear(depth=1.0, viewport=viewport)
+
     def _release_textures(self) -> None:
+        if self._blank is not None:
+            self._blank[1].release()
+            self._blank[0].release()
+            self._blank = None
         if self.texture is not None:
             self.fbo.release()
             self.texture.release()
@@ -437,7 +464,8 @@ class ShadowAtlas:
             vp = ((t % cols) * cell, (t // cols) * cell, resolution, resolution)
             fbo.viewport = vp
             if not moving:
-                fbo.clear(depth=1.0, viewport=vp)
+                self._clear_tile(vp)
+                fbo.use()
             if proj is None:
                 prog["u_basis_x"].value = tuple(rows[0])
                 prog["u_basis_y"].value = tuple(rows[1])
