@@ -346,11 +346,10 @@ class ShadowAtlas:
         # those of a standing light stay as they were. Otherwise the texture is made for
         # these lights' tiles side by side. Either way it is cleared whole, and each light
         # draws the faces it needs.
-        recorded = {light.id: self._moving.get(light.id) for light, *_ in pending}
         held = {
             light.id: r
             for light, _, key, _, _ in pending
-            if (r := recorded[light.id]) is not None and r[0] == key
+            if (r := self._moving.get(light.id)) is not None and r[0] == key
         }
         standing = len(held) == len(pending)
         if standing and all(faces <= held[light.id][2] for light, _, _, faces, _ in pending):
