@@ -139,3 +139,28 @@ def test_a_dragged_light_moves_alone() -> None:
         a.position != b.position
         for a, b in zip(base.lights, moving_state(base, 1).lights, strict=True)
     )
+
+
+def test_a_dimmed_light_changes_its_intensity_alone() -> None:
+    from andon.engine.bench import FULL_ROWS, dimmed_state
+    from andon.engine.demo import demo_state
+
+    base = demo_state(1.0)
+    (row,) = [r for r in FULL_ROWS if r.dimmed]
+    assert not row.moving and row.dimmed in {light.id for light in base.lights}
+    seen = set()
+    for k in range(1, 30):
+        state = dimmed_state(base, k, row.dimmed)
+        for before, after in zip(base.lights, state.lights, strict=True):
+            changed = after.model_dump(exclude={"intensity"}) != before.model_dump(
+                exclude={"intensity"}
+            )
+            assert not changed  # position, colour and the rest stay
+            if after.id == row.dimmed:
+                f = after.intensity / before.intensity  # type: ignore[operator]
+                assert 0.6 - 1e-12 <= f <= 0.9 + 1e-12
+                seen.add(round(f, 6))
+            else:
+                assert after.intensity == before.intensity
+        assert state.version == base.version + k
+    assert len(seen) == 29  # a new value every frame

@@ -7,10 +7,12 @@ from __future__ import annotations
 from collections.abc import Iterator
 from dataclasses import replace
 from pathlib import Path
+from typing import Any
 
 import cv2
 import numpy as np
 import pytest
+from numpy.typing import NDArray
 
 from andon.engine.agreement import compare
 from andon.engine.bundle import load_bundle
@@ -916,10 +918,100 @@ def test_illuminance_map_serves_still_lights_and_moving_ones_per_pixel(
             # contact shadows: measured 0.945 of pixels within 1 code value
             assert (d <= 1).mean() >= 0.93 and d.mean() < 0.6
         moved = demo_state(1.4, version=9)  # the fairy moves on too
-        spot = moved.light("table-spot").model_copy(update={"intensity": 500.0})
+        spot = moved.light("table-spot")
+        spot = spot.model_copy(
+            update={"position": (spot.position[0], spot.position[1] + 0.01, spot.position[2])}
+        )
         lights = tuple(spot if x.id == "table-spot" else x for x in moved.lights)
         cached.relight(views, moved.model_copy(update={"lights": lights}))
-        assert cached.stats.lights_cached == 1  # the changed spot went back to per pixel
+        assert cached.stats.lights_cached == 1  # the moved spot went back to per pixel
+
+
+def _with_gains(state: LightingState, gains: dict[str, tuple[float, Any]]) -> LightingState:
+    """`state` with the lights of `gains` given (intensity in cd, colour or None)."""
+    lights = []
+    for x in state.lights:
+        if x.id in gains:
+            intensity, color = gains[x.id]
+            update: dict[str, Any] = {"intensity": intensity}
+            if color is not None:
+                update["color"] = color
+            x = x.model_copy(update=update)
+        lights.append(x)
+    return state.model_copy(update={"lights": tuple(lights)})
+
+
+@pytest.mark.parametrize("forward", [True, False])
+def test_a_dimmer_drag_keeps_the_light_in_the_maps(
+    gl: GlContext, tmp_path: Path, forward: bool
+) -> None:
+    """Lights whose intensity or colour changes stay in the illuminance maps (held at unit
+    gain): no map is rendered again, the pass reads up to DIMMED_MAX of them from their own
+    maps times the change and the sum takes the others' changes (and theirs once they stop);
+    every frame equals, within float rounding, an engine that rendered the maps for the new
+    gains afresh. A gain lowered to a tenth, and a drag longer than FOLDS_MAX, re-sum."""
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+    from andon.engine.gl.engine import DIMMED_MAX
+    from andon.engine.gl.illum_map import FOLDS_MAX
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    rig = bundle.scene.rig("hmd")
+    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    ref = ReferenceRelighter(bundle)
+    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    base = demo_state(1.0)
+    ids = [x.id for x in base.lights]
+    peak = {
+        x.id: x.intensity or bundle.photometry(x.ies).max_candela  # type: ignore[arg-type]
+        for x in base.lights
+    }
+    assert len(ids) == 3 > DIMMED_MAX  # one light beyond the pass's share folds every frame
+
+    def settled(state: LightingState) -> list[NDArray[np.uint8]]:
+        with GlEngine(bundle, settings, context=gl) as fresh:
+            for k in range(10):
+                out = fresh.relight(views, state.model_copy(update={"version": k}))
+            assert fresh.stats.lights_cached == 3
+        return out
+
+    def same(a: list[NDArray[np.uint8]], b: list[NDArray[np.uint8]]) -> None:
+        for x, y in zip(a, b, strict=True):
+            d = np.abs(x.astype(int) - y.astype(int)).max(-1)
+            # the same sums in another order: float rounding moves a pixel by one code at most
+            assert d.max() <= 1 and (d == 0).mean() >= 0.999, (d.max(), (d == 0).mean())
+
+    def drag(k: int) -> LightingState:
+        f = 1.02 + 0.02 * (k % 40)  # never the base gain; within FOLD_MIN_RATIO of its peak
+        tint = (1.0, 0.9 + 0.002 * (k % 40), 0.8)
+        a, b, c = (peak[i] for i in ids)
+        return _with_gains(
+            base, {ids[0]: (a * f, tint), ids[1]: (b * f, None), ids[2]: (c * (2.0 - f), None)}
+        )
+
+    settings = GpuSettings(forward=forward)
+    with GlEngine(bundle, settings, context=gl) as engine:
+        for k in range(10):
+            engine.relight(views, base.model_copy(update={"version": k}))
+        assert engine.stats.lights_cached == 3
+        renders = engine.illum.renders  # type: ignore[union-attr]
+        for k in range(1, FOLDS_MAX + 8):  # every gain changes every frame
+            out = engine.relight(views, drag(k).model_copy(update={"version": 100 + k}))
+            assert engine.stats.lights_cached == 3 and engine.stats.lights_dimmed == DIMMED_MAX, k
+            if k in (1, 2, FOLDS_MAX + 7):
+                same(out, settled(drag(k)))
+        stop = drag(FOLDS_MAX + 7)
+        for k in range(3):  # the drag stops: the read gains fold into the sum
+            out = engine.relight(views, stop.model_copy(update={"version": 200 + k}))
+        assert engine.stats.lights_dimmed == 0
+        same(out, settled(stop))
+        low = _with_gains(
+            base, {ids[1]: (0.1 * peak[ids[1]], None)}
+        )  # below FOLD_MIN_RATIO: a re-sum
+        for k in range(3):
+            out = engine.relight(views, low.model_copy(update={"version": 300 + k}))
+        same(out, settled(low))
+        assert engine.illum.renders == renders  # type: ignore[union-attr]
 
 
 def test_lights_that_stop_together_settle_to_full_resolution_shadows_and_maps(

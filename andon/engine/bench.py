@@ -51,6 +51,8 @@ class Row:
     path: bool = False
     # moving rows: only the light of this id moves (an operator dragging one light)
     only: str | None = None
+    # the light of this id has its dimmer moved every frame, the others stand
+    dimmed: str | None = None
 
 
 FULL_ROWS = (
@@ -99,6 +101,7 @@ FULL_ROWS = (
     Row("CG objects lit per pixel (no CG map), still", {"cg_map": False}),
     Row("default, lights moving 6 frames then still 6", {}, cycle=6),
     Row("the table spot dragged, the other lights still", {}, moving=True, only="table-spot"),
+    Row("the table spot's dimmer moving, the lights still", {}, dimmed="table-spot"),
     # an HMD's views change every frame; "× default" is then the price of that against the
     # rows above, whose views stand still
     Row("camera on its path, lights still", {}, path=True),
@@ -179,6 +182,24 @@ def moving_state(base: LightingState, k: int, only: str | None = None) -> Lighti
         a = 0.2 * k + i
         offset = np.array([0.03 * math.cos(a), 0.03 * math.sin(a), 0.0])
         lights.append(light.model_copy(update={"position": tuple(np.add(light.position, offset))}))
+    return base.model_copy(update={"lights": tuple(lights), "version": base.version + k})
+
+
+def dimmed_state(base: LightingState, k: int, light_id: str) -> LightingState:
+    """`base` with the intensity (colour, for an IES light at its file's own candela) of
+    light `light_id` at 60–90 % of its own for frame k, a new value each frame: an operator
+    moving its dimmer."""
+    f = 0.75 + 0.15 * math.sin(0.2 * k)
+    lights = []
+    for light in base.lights:
+        if light.id == light_id:
+            update: dict[str, Any] = (
+                {"intensity": light.intensity * f}
+                if light.intensity is not None
+                else {"color": tuple(c * f for c in light.color)}
+            )
+            light = light.model_copy(update=update)
+        lights.append(light)
     return base.model_copy(update={"lights": tuple(lights), "version": base.version + k})
 
 
@@ -318,14 +339,17 @@ class Bench:
                 # only ever adds time, and a burst of it falls on other rows in each pass.
                 # A setting's pass alternates with the default's on the same frames, so
                 # its ratio to the default holds however the machine's speed drifts.
-                # A row on the camera path takes turns with the default whose views stand.
+                # A row on the camera path takes turns with the default whose views stand,
+                # a row with one light dragged or dimmed with the default with none.
                 for row, result in reversed(list(zip(rows, results, strict=True))):
                     settings = replace(GpuSettings(), **row.overrides)
                     with GlEngine(bundle, settings, context=gl) as engine:
                         mine = self._frame(engine, row, path, state)
-                        if row.overrides or row.path:
+                        if row.overrides or row.path or row.only or row.dimmed:
                             with GlEngine(bundle, context=gl) as default:
-                                standing = replace(row, overrides={}, path=False)
+                                standing = replace(row, overrides={}, path=False, dimmed=None)
+                                if row.only:  # an operator's edit against the lights still
+                                    standing = replace(standing, moving=False, only=None)
                                 theirs = self._frame(default, standing, path, state)
                                 times, base = self._paired(mine, theirs)
                             result["over_default"] = float(np.median(times) / np.median(base))
@@ -443,6 +467,8 @@ class Bench:
                 s = moving_state(state, last + 1).model_copy(update={"version": k})
             elif row.moving:
                 s = moving_state(state, k + 1, row.only)
+            elif row.dimmed:
+                s = dimmed_state(state, k + 1, row.dimmed)
             else:
                 s = state.model_copy(update={"version": k})
             return list(engine.relight(views, s))
@@ -464,9 +490,10 @@ class Bench:
         times = self._time(frame)
         views = path[0]
         # the error of what this setting shows for the reference state: after warm-up for
-        # still rows (the illuminance map is in use), the first frame of a move otherwise
+        # still rows (the illuminance map is in use), the first frame of a move (or of a
+        # dimmer at the reference's value) otherwise
         images = engine.relight(views, state.model_copy(update={"version": 10_000}))
-        if not row.moving:
+        if not (row.moving or row.dimmed):
             images = engine.relight(views, state.model_copy(update={"version": 10_001}))
         err = [psnr(a, b) for a, b in zip(images, reference, strict=True)]
         within = [
@@ -488,6 +515,7 @@ class Bench:
             "cycle_frames": row.cycle,
             "camera_path": row.path,
             "moving_light": row.only,
+            "dimmed_light": row.dimmed,
             "psnr_db": float(min(err)),
             "within_1": float(min(within)),
             "stages_ms": {k: float(np.median(v)) for k, v in stages.items()},

@@ -76,7 +76,15 @@ TEXTURE_UNITS = {
     "u_cached_cg": 10,
     "u_live": 11,
     "u_shadow_moving": 12,
+    # the maps of lights whose gain is changing (DIMMED_MAX of them), surfaces' then CG's
+    "u_dimmed0": 13,
+    "u_dimmed1": 14,
+    "u_dimmed_cg0": 15,
+    "u_dimmed_cg1": 16,
 }
+# lights in the maps whose gain (intensity · colour) is changing that the shading pass reads
+# from their own maps per pixel; any further ones are folded into the sum every frame
+DIMMED_MAX = 2
 
 
 def _slot_defines(
@@ -180,6 +188,7 @@ class FrameStats:
     lights_used: int = 0
     lights_culled: int = 0
     lights_cached: int = 0
+    lights_dimmed: int = 0  # cached lights whose changing gain the pass reads from their maps
     illum_map_renders: int = 0
     baked_folded: bool = False  # the baked lightmaps are in the illuminance map's sum
     depth_prepass: bool = False  # the forward path drew a depth pre-pass
@@ -265,7 +274,11 @@ class GlEngine:
                 self.cg_illum = IlluminanceMap(
                     self.ctx, self.gpu, self.gpu.cg_atlas_size, 2, self.gl.wait
                 )
-        self._still: dict[str, tuple[Any, int]] = {}
+        # each light's map key and frames unchanged, its gain and frames unchanged
+        self._still: dict[str, tuple[Any, int, bytes, int]] = {}
+        # (sampler, gain − the gain in the sum) of the maps the pass reads this frame, for the
+        # surface map and the CG map
+        self._dimmed: tuple[list[tuple[Any, Any]], list[tuple[Any, Any]]] = ([], [])
         self._baked_still: tuple[Any, int] = (None, 0)
         self.stats = FrameStats()
         self._closed = False
@@ -391,12 +404,8 @@ class GlEngine:
         for i, light in enumerate(lights):
             basis = photometric_frame(light.direction, light.roll)
             rel = np.asarray(light.position, dtype=np.float64) - origin
-            if light.ies is not None:
-                layer = float(self.gpu.ies_layer(light.ies))
-                peak = float(self.bundle.photometry(light.ies).max_candela)
-                scale = peak if light.intensity is None else float(light.intensity)
-            else:
-                layer, scale = -1.0, float(light.intensity or 0.0)
+            layer = -1.0 if light.ies is None else float(self.gpu.ies_layer(light.ies))
+            scale = self._intensity_scale(light)
             cos_in = cos_out = cone = 0.0
             if isinstance(light, SpotLight):
                 cos_in = math.cos(math.radians(light.inner_angle))
@@ -428,9 +437,34 @@ class GlEngine:
             row[7] = (cone, *shadow[4:])
         return out.astype(np.float32)
 
+    def _intensity_scale(self, light: AnyLight) -> float:
+        """The candela the light's distribution (peak 1) is scaled by."""
+        if light.ies is not None and light.intensity is None:
+            return float(self.bundle.photometry(light.ies).max_candela)
+        return float(light.intensity or 0.0)
+
+    def _gain(self, light: AnyLight) -> NDArray[np.float32]:
+        """(3,) what ΔE of the light scales with on real surfaces and CG objects: intensity ·
+        colour (· transparency for an emitter). The illuminance maps hold each light at
+        unit gain and the sum multiplies, so a dimmer or colour change re-renders no map."""
+        t = light.transparency if isinstance(light, Emitter) else 1.0
+        return (
+            np.asarray(light.color, dtype=np.float64) * self._intensity_scale(light) * t
+        ).astype(np.float32)
+
     @staticmethod
-    def _light_key(light: AnyLight) -> tuple[Any, ...]:
-        return tuple(light.model_dump(exclude={"enabled"}).items())
+    def _map_key(light: AnyLight) -> tuple[Any, ...]:
+        """What a light's illuminance maps depend on: all but its gain (and `enabled`)."""
+        gain = {"enabled", "intensity", "color", "transparency"}
+        return tuple(light.model_dump(exclude=gain).items())
+
+    @staticmethod
+    def _unit_gain(light: AnyLight) -> AnyLight:
+        """The light at gain 1 (what its maps are rendered with)."""
+        unit: dict[str, Any] = {"color": (1.0, 1.0, 1.0), "intensity": 1.0}
+        if isinstance(light, Emitter):
+            unit["transparency"] = 1.0
+        return light.model_copy(update=unit)
 
     def _baked_gains(self, state: LightingState) -> NDArray[np.float32]:
         """(n_baked, 3) live scale · colour of each baked light."""
@@ -467,31 +501,36 @@ class GlEngine:
         in, when given)."""
         if self.illum is None:
             return set()
-        still: dict[str, tuple[Any, int]] = {}
+        still: dict[str, tuple[Any, int, bytes, int]] = {}
+        gains = {x.id: self._gain(x) for x in lights}
         for light in lights:
-            key = self._light_key(light)
+            key, gain = self._map_key(light), gains[light.id].tobytes()
             prev = self._still.get(light.id)
             count = prev[1] + 1 if prev is not None and prev[0] == key else 1
-            still[light.id] = (key, count)
+            gain_count = prev[3] + 1 if prev is not None and prev[2] == gain else 1
+            still[light.id] = (key, count, gain, gain_count)
         self._still = still
-        # a map is kept while its light and its shadow tiles stay the same; only whole tiles
-        # serve the maps: those at full resolution (a light that just stopped reaches them a
-        # frame or more later; moving tiles may hold just the cube faces in view)
+        # a map is kept while its light's geometry and its shadow tiles stay the same; only
+        # whole tiles serve the maps: those at full resolution (a light that just stopped
+        # reaches them a frame or more later; moving tiles may hold just the faces in view)
         ready = [
             (i, (k, shadow_slots[i].resolution if i in shadow_slots else 0))
-            for i, (k, c) in still.items()
+            for i, (k, c, _, _) in still.items()
             if c >= ILLUM_MAP_STILL_FRAMES
             and (i not in shadow_slots or shadow_slots[i].resolution == self.shadows.res)
         ]
         # at most one light enters the maps a frame (lights that stop together do not make
         # one slow frame); the others stay per pixel until their turn
         chosen = [x for x in ready if self.illum.holds(*x)]
+        # lights held whose gain is changing (a dimmer drag) keep theirs in the sums, and
+        # the pass adds their own maps times the change (the rest fold it into the sums)
+        reading = [i for i, _ in chosen if still[i][3] < ILLUM_MAP_STILL_FRAMES][:DIMMED_MAX]
         chosen += [x for x in ready if not self.illum.holds(*x)][:1]
         by_id = {x.id: x for x in lights}
         before = self.illum.renders + (self.cg_illum.renders if self.cg_illum else 0)
 
         def render_one(light_id: str, prog: Any) -> dict[str, Any]:
-            light = by_id[light_id]
+            light = self._unit_gain(by_id[light_id])
             slots = {light_id: shadow_slots[light_id]} if light_id in shadow_slots else {}
             defines = {
                 "N_LIGHTS": 1,
@@ -518,10 +557,12 @@ class GlEngine:
                 prog["u_atlas"].value = self.shadows.atlas_uniform
             return defines
 
-        self.illum.update(chosen, render_one, baked)
+        triples = [(i, k, gains[i]) for i, k in chosen]
+        self._dimmed = self.illum.update(triples, render_one, baked, reading), []
         if self.cg_illum is not None:
-            self.cg_illum.update(chosen, render_one)
+            self._dimmed = self._dimmed[0], self.cg_illum.update(triples, render_one, None, reading)
         stats.lights_cached = len(chosen)
+        stats.lights_dimmed = len(self._dimmed[0])
         after = self.illum.renders + (self.cg_illum.renders if self.cg_illum else 0)
         stats.illum_map_renders = after - before
         return {i for i, _ in chosen}
@@ -629,6 +670,8 @@ class GlEngine:
             "N_BAKED": 0 if folded else len(self.gpu.baked_ids),
             "N_CACHED": int(bool(cached) or folded is not None),
             "CACHED_CG": bool(cached) and self.cg_illum is not None,
+            "N_DIMMED": len(self._dimmed[0]),
+            "N_DIMMED_CG": len(self._dimmed[1]),
             "HAS_TABLE": self.gpu.has_table,
             "N_TABLE_ROWS": self.gpu.table_rows,
             "LUT_SIZE": self.settings.lut_size,
@@ -815,6 +858,15 @@ class GlEngine:
             bind("u_cached", self.illum.sum)
         if cached and self.cg_illum is not None:
             bind("u_cached_cg", self.cg_illum.sum)
+        for suffix, dimmed in zip(("", "_cg"), self._dimmed, strict=True):
+            for k, (sampler, _) in enumerate(dimmed):
+                name = f"u_dimmed{suffix}{k}"
+                sampler.use(TEXTURE_UNITS[name])
+                u[name] = TEXTURE_UNITS[name]
+            if dimmed:
+                u[f"u_dimmed{suffix}_gain"] = np.asarray(
+                    [g for _, g in dimmed], np.float32
+                ).tobytes()
         if self.gpu.baked is not None and not folded:
             bind("u_baked", self.gpu.baked)
             u["u_baked_gain"] = self._baked_gains(state).tobytes()

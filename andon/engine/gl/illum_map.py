@@ -3,11 +3,12 @@ whose lights did not move pays one texture fetch per pixel instead of a lighting
 
 Two maps exist: the surface model's, in its lightmap atlas, and (when the scene has CG
 objects) the CG objects', in an atlas of one chart per triangle (`lightmap.triangle_atlas`).
-Each cached light has its own texel map per atlas, rendered once when it becomes still (with
-its shadows) and kept while it stays still; the shading passes read the sum of the cached
-maps. Baked lightmaps whose gains (scale · colour) and keyframe time are still are added into
-the surface sum, sampled bilinearly at its texel centres, so the pass fetches one texture
-instead of two. Shells always get every light per pixel.
+Each cached light has its own texel map per atlas at unit gain, rendered once when it
+becomes still (with its shadows) and kept while it stays still; the shading passes read the
+sum of the cached maps times their gains. Baked lightmaps whose gains (scale · colour) and
+keyframe time are still are added into the surface sum, sampled bilinearly at its texel
+centres, so the pass fetches one texture instead of two. Shells always get every light per
+pixel.
 
 Everything stays on the GPU: a light's map is its texels pass, padded by drawing each
 triangle again grown by `PAD_TEXELS` in uv (positions extrapolated along the triangle's own
@@ -16,16 +17,21 @@ just outside the border rather than black; sums are additive passes. No read-bac
 light that stops costs a few milliseconds, not a stall.
 
 The rule (GpuSettings.illum_map): a light is served from the maps once its position, aim,
-cone, intensity and colour have been the same for `ILLUM_MAP_STILL_FRAMES` frames in a row,
+cone and distribution have been the same for `ILLUM_MAP_STILL_FRAMES` frames in a row,
 when the scene has a lightmap atlas, at most one light entering a frame; a light that
-changes goes back to per-pixel evaluation that same frame. Its price is the maps'
-resolution: bilinear texels blur shadow and cone edges (`andon bench` reports the error
-against the per-pixel path).
+moves goes back to per-pixel evaluation that same frame. Its gain (intensity · colour ·
+an emitter's transparency) may change without leaving: maps hold their light at unit gain
+and the sum multiplies, so a held light whose gain is changing (a dimmer drag) stays in the
+sum at the gain it had and the shading pass adds its own map times the change (up to
+engine.DIMMED_MAX lights; further ones add the change to the sum every frame); once the
+gain has stood for `ILLUM_MAP_STILL_FRAMES` frames the change is added to the sum. Its
+price is the maps' resolution: bilinear texels blur shadow and cone edges (`andon bench`
+reports the error against the per-pixel path).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Collection
 from typing import Any
 
 import numpy as np
@@ -40,6 +46,16 @@ ILLUM_MAP_STILL_FRAMES = 2
 PAD_TEXELS = 2.0
 # a grown corner moves at most this many pads (sharp corners would otherwise spike)
 _MAX_MITER = 3.0
+
+# a held light's gain (intensity · colour) that changes, and a light that joins, is added to
+# the sum as the difference, at most FOLDS_MAX times between re-sums and only while no gain
+# component in the sum is below FOLD_MIN_RATIO of its peak since the last re-sum: then
+# every sum since is at most 1 / FOLD_MIN_RATIO = 4 times the current one (sums of
+# non-negative terms), so each add rounds (product, then sum) within 4 ulps of the current
+# sum, and the sum stays within 4 · FOLDS_MAX = 256 ulps ≈ 3e-5 of itself summed afresh:
+# far below half a code value of any response curve
+FOLDS_MAX = 64
+FOLD_MIN_RATIO = 0.25
 
 RenderOne = Callable[[str, Any], dict[str, Any]]
 
@@ -106,7 +122,12 @@ class IlluminanceMap:
         self.sum = self._texture()
         self.sum.filter = (ctx.LINEAR, ctx.LINEAR)
         self._sum_fbo = ctx.framebuffer([self.sum])
-        self._sum_ids: tuple[Any, ...] = ((), None)
+        self._gains: dict[str, NDArray[np.float32]] = {}  # each summed light's gain in it
+        self._baked_key: Any = None  # the baked term's key in the sum, None: not in it
+        self._peaks: dict[str, NDArray[np.float32]] = {}  # their peaks since the last re-sum
+        self._folds = 0  # differences added since the last re-sum
+        self._summed = False  # the sum has been cleared once
+        self._readers: dict[int, Any] = {}  # map texture → its bilinear sampler
         self._add: tuple[Any, Any] | None = None
         self._baked: tuple[Any, Any] | None = None
         self.renders = 0
@@ -160,43 +181,86 @@ class IlluminanceMap:
 
     def update(
         self,
-        cached: list[tuple[str, Any]],
+        cached: list[tuple[str, Any, NDArray[np.float32]]],
         render_one: RenderOne,
         baked: tuple[Any, NDArray[np.float32]] | None = None,
-    ) -> Any:
-        """Make the sum texture hold exactly the lights `cached` ((id, key) pairs), plus,
-        when given, `baked` = (key, gains (n_baked, 3)): the scene's baked lightmaps (as
-        `SceneGpu.update_baked` last uploaded them) times their gains, re-summed only
-        when the key changed. `render_one(light_id, program)` sets a program's uniforms and
-        textures for one light (positions relative to the scene anchor) and returns the
-        program's defines. Returns the sum texture."""
-        wanted = dict(cached)
+        reading: Collection[str] = (),
+    ) -> list[tuple[Any, NDArray[np.float32]]]:
+        """Make the sum texture hold the lights `cached` — (id, key, gain) triples: the
+        light's map for `key` at unit gain (rendered when not held) times `gain` (3,) —
+        plus, when given, `baked` = (key, gains (n_baked, 3)): the scene's baked lightmaps
+        (as `SceneGpu.update_baked` last uploaded them) times their gains. The lights of
+        `reading` that the sum already holds keep the gain they are in it with; for those
+        whose gain differs, returns (map texture, gain − the gain in the sum), which the
+        shading pass adds per pixel, so a dimmer drag costs a fetch, not a sum.
+        `render_one(light_id, program)` sets a program's uniforms and textures for one
+        light at unit gain (positions relative to the scene anchor) and returns the
+        program's defines. The sum stays within FOLDS_MAX roundings of summing afresh."""
+        wanted = {i: key for i, key, _ in cached}
+        live = {i: np.asarray(g, dtype=np.float32) for i, _, g in cached}
+        full = False
         for light_id in list(self._maps):
             if wanted.get(light_id) != self._maps[light_id][0]:
                 _, tex, fbo = self._maps.pop(light_id)
                 self._spare.append((tex, fbo))
-        added = []
-        for light_id, key in cached:
+                full = full or self._gains.pop(light_id, None) is not None
+        for light_id, key, _ in cached:
             if light_id not in self._maps:
                 self._maps[light_id] = (key, *self._render(light_id, render_one))
-                added.append(light_id)
-        held = tuple((i, self._maps[i][0]) for i in sorted(self._maps))
+        target = {
+            i: self._gains[i] if i in reading and i in self._gains else g for i, g in live.items()
+        }
         baked_key = None if baked is None else baked[0]
-        if (held, baked_key) != self._sum_ids:
+        # a new texture holds anything: the first sum with something in it starts cleared
+        full = full or baked_key != self._baked_key or (not self._summed and bool(target))
+        adds: list[tuple[Any, NDArray[np.float32]]] = []
+        peaks = dict(self._peaks)
+        for i, g in target.items():
+            old = self._gains.get(i, np.zeros(3, dtype=np.float32))
+            if not np.array_equal(old, g):
+                peak = np.maximum(peaks.get(i, g), g)
+                peaks[i] = peak
+                full = full or not bool(np.all(g >= FOLD_MIN_RATIO * peak))
+                adds.append((self._maps[i][1], g - old))
+        full = full or self._folds + len(adds) > FOLDS_MAX
+        if full:
             self._wait()
-            # lights that only joined are added to the sum as it is; anything else (a light
-            # left, the baked gains changed) sums everything again
-            kept = tuple((i, k) for i, k in held if i not in added)
-            if (kept, baked_key) == self._sum_ids:
-                self._add_to_sum([self._maps[i][1] for i in added], None, clear=False)
-            else:
-                self._add_to_sum([tex for _, tex, _ in self._maps.values()], baked, clear=True)
-            self._sum_ids = (held, baked_key)
+            self._add_to_sum([(self._maps[i][1], g) for i, g in target.items()], baked, True)
+            self._folds = 0
+            self._summed = True
+            peaks = dict(target)
+        elif adds:
+            self._wait()
+            self._add_to_sum(adds, None, clear=False)
+            self._folds += len(adds)
+        if full or adds:
             self._wait()  # the frame's passes sample the sum
-        return self.sum
+        self._gains = dict(target)
+        self._peaks = {i: peaks[i] for i in target}
+        self._baked_key = baked_key
+        return [
+            (self._reader(self._maps[i][1]), live[i] - target[i])
+            for i in reading
+            if i in target and not np.array_equal(live[i], target[i])
+        ]
+
+    def _reader(self, tex: Any) -> Any:
+        """A sampler reading the map `tex` bilinearly, as the shading pass reads the sum (the
+        sum pass reads the maps texel for texel, NEAREST); `.use(unit)` binds both."""
+        if tex.glo not in self._readers:
+            self._readers[tex.glo] = self.ctx.sampler(
+                texture=tex,
+                filter=(self.ctx.LINEAR, self.ctx.LINEAR),
+                repeat_x=False,
+                repeat_y=False,
+            )
+        return self._readers[tex.glo]
 
     def _add_to_sum(
-        self, maps: list[Any], baked: tuple[Any, NDArray[np.float32]] | None, clear: bool
+        self,
+        maps: list[tuple[Any, NDArray[np.float32]]],
+        baked: tuple[Any, NDArray[np.float32]] | None,
+        clear: bool,
     ) -> None:
         ctx = self.ctx
         fbo = self._sum_fbo
@@ -214,8 +278,9 @@ class IlluminanceMap:
                     self._add = (prog, ctx.vertex_array(prog, []))
                 prog, vao = self._add
                 prog["u_map"].value = 0
-                for tex in maps:
+                for tex, gain in maps:
                     tex.use(0)
+                    prog["u_gain"].value = tuple(float(x) for x in gain)
                     vao.render(vertices=3)
             if baked is not None and self.gpu.baked is not None:
                 n = len(self.gpu.baked_ids)
@@ -233,6 +298,9 @@ class IlluminanceMap:
             ctx.blend_func = ctx.SRC_ALPHA, ctx.ONE_MINUS_SRC_ALPHA
 
     def release(self) -> None:
+        for sampler in self._readers.values():
+            sampler.release()
+        self._readers.clear()
         for prog, vao, grown in self._programs.values():
             grown.release()
             vao.release()

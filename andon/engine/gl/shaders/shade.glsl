@@ -55,6 +55,22 @@ uniform sampler2D u_cached;            // ΔE of the still lights per lightmap t
 #if defined CACHED_CG
 uniform sampler2D u_cached_cg;         // the same per texel of the CG objects' charts
 #endif
+// Lights in the maps whose gain is changing (a dimmer drag): their own maps, at unit gain,
+// times the gain now less the gain the sum holds them with (engine.py DIMMED_MAX)
+#if defined N_DIMMED && N_DIMMED > 0
+uniform sampler2D u_dimmed0;
+#if N_DIMMED > 1
+uniform sampler2D u_dimmed1;
+#endif
+uniform vec3 u_dimmed_gain[N_DIMMED];
+#endif
+#if defined N_DIMMED_CG && N_DIMMED_CG > 0
+uniform sampler2D u_dimmed_cg0;
+#if N_DIMMED_CG > 1
+uniform sampler2D u_dimmed_cg1;
+#endif
+uniform vec3 u_dimmed_cg_gain[N_DIMMED_CG];
+#endif
 
 // Relit codes (in [0, 255]: every curve clamps; not rounded) of a pixel: `captured` codes,
 // `inv_exposure` of its view, position `p` relative to the frame origin, unit normal `n`,
@@ -121,9 +137,23 @@ vec3 shade(Curves m, int layer, vec3 captured, float inv_exposure, vec3 p, vec3 
 #if N_CACHED > 0
         delta += texture(u_cached, uv).rgb;
 #endif
+#if defined N_DIMMED && N_DIMMED > 0
+        delta += u_dimmed_gain[0] * texture(u_dimmed0, uv).rgb;
+#if N_DIMMED > 1
+        delta += u_dimmed_gain[1] * texture(u_dimmed1, uv).rgb;
+#endif
+#endif
     }
 #if defined CACHED_CG
-    if (layer == 2) delta += texture(u_cached_cg, uv).rgb;
+    if (layer == 2) {
+        delta += texture(u_cached_cg, uv).rgb;
+#if defined N_DIMMED_CG && N_DIMMED_CG > 0
+        delta += u_dimmed_cg_gain[0] * texture(u_dimmed_cg0, uv).rgb;
+#if N_DIMMED_CG > 1
+        delta += u_dimmed_cg_gain[1] * texture(u_dimmed_cg1, uv).rgb;
+#endif
+#endif
+    }
 #endif
     return forward3(m, u_tone * e + delta);
 }

@@ -1,5 +1,5 @@
 // Sums of the illuminance map, added by blending: one cached light's map (same size as the
-// sum), or with N_BAKED the baked lightmaps times their gains, sampled bilinearly at this
+// sum, at unit gain) times u_gain (negative to take some of it away), or with N_BAKED the baked lightmaps times their gains, sampled bilinearly at this
 // texel's centre in uv (as the shading pass would sample them).
 #include "fullscreen.glsl"
 #if defined FRAGMENT_SHADER
@@ -10,6 +10,7 @@ uniform vec2 u_texel;   // 1 / the sum's size
 #else
 #include "pixel.glsl"
 uniform sampler2D u_map;
+uniform vec3 u_gain;
 #endif
 out vec4 o_sum;
 
@@ -21,7 +22,7 @@ void main() {
         s += u_baked_gain[b] * texture(u_baked, vec3(uv, float(b))).rgb;
     o_sum = vec4(s, 0.0);
 #else
-    o_sum = vec4(at_pixel(u_map).rgb, 0.0);
+    o_sum = vec4(u_gain * at_pixel(u_map).rgb, 0.0);
 #endif
 }
 #endif
