@@ -421,9 +421,11 @@ def test_axial_ies_with_few_angles_is_compiled_in_and_agrees(
 def test_still_baked_lightmaps_fold_into_the_illuminance_map(
     gl: GlContext, make_bundle: BundleMaker
 ) -> None:
-    """Once its gains are still, a baked light is read from the illuminance map's sum
-    (resampled at its texels) instead of its own lightmap: the frames agree with the
-    reference either way, and a gain that changes is sampled directly that same frame."""
+    """Once its keyframe time is still, a baked light is read from the illuminance map's sum
+    (resampled at its texels) instead of its own lightmap; while its gains change (a
+    dimmer drag) the sum keeps its gains and the pass samples the lightmap times the
+    change, which joins the sum once the gains stand (by difference, or afresh when a gain
+    falls below a quarter): every frame agrees with the reference."""
     v, f = plane(4.0)
     uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
     scene = make_bundle(
@@ -443,13 +445,18 @@ def test_still_baked_lightmaps_fold_into_the_illuminance_map(
     dimmed = state.model_copy(
         update={"baked": {"lamp": BakedLightState(scale=0.3, color=(1.0, 0.5, 0.9))}}
     )
+    dark = state.model_copy(
+        update={"baked": {"lamp": BakedLightState(scale=0.1, color=(1.0, 0.5, 0.9))}}
+    )
     with GlEngine(bundle, GpuSettings(illum_map_resolution=256), context=gl) as engine:
-        folded = []
-        for k, s in enumerate((state, state, state, dimmed, dimmed)):
+        folded, sampled = [], []
+        for k, s in enumerate((state, state, state, dimmed, dimmed, dimmed, dark, dark)):
             out = engine.relight([view], s.model_copy(update={"version": k}))[0]
             folded.append(engine.stats.baked_folded)
+            sampled.append(engine.stats.variant["N_BAKED"] > 0)
             assert_agrees([(out, compare(out, ref.relight([view], s)[0], view, s, ref), view)])
-    assert folded == [False, True, True, False, True]
+    assert folded == [False] + [True] * 7
+    assert sampled == [True, False, False, True, False, False, True, False]
 
 
 def test_shadows_agree_away_from_shadow_edges(gl: GlContext, make_bundle: BundleMaker) -> None:

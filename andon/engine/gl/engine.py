@@ -279,7 +279,12 @@ class GlEngine:
         # (sampler, gain − the gain in the sum) of the maps the pass reads this frame, for the
         # surface map and the CG map
         self._dimmed: tuple[list[tuple[Any, Any]], list[tuple[Any, Any]]] = ([], [])
-        self._baked_still: tuple[Any, int] = (None, 0)
+        # the baked term's keyframe time and gains, and frames each has been unchanged
+        self._baked_still: tuple[Any, bytes, int, int] = (None, b"", 0, 0)
+        # gains the pass multiplies the baked lightmaps by this frame (None: the sum holds
+        # them as they are)
+        self._baked_pass: NDArray[np.float32] | None = None
+        self._baked_rest: NDArray[np.float32] | None = None  # the sum's answer for it
         self.stats = FrameStats()
         self._closed = False
 
@@ -475,30 +480,34 @@ class GlEngine:
                 gains[b] = np.asarray(live.color) * live.scale
         return gains
 
-    def _folded_baked(self, state: LightingState) -> tuple[Any, NDArray[np.float32]] | None:
-        """The baked term for the illuminance map's sum — (key, gains) — once the gains and
-        the keyframe time have been the same for ILLUM_MAP_STILL_FRAMES frames; None while
-        they change (the shading pass then samples the lightmaps itself)."""
+    def _folded_baked(self, state: LightingState) -> tuple[Any, NDArray[np.float32], bool] | None:
+        """The baked term for the illuminance map's sum — (keyframe time, gains, whether the
+        gains are changing) — once the time has been the same for ILLUM_MAP_STILL_FRAMES
+        frames; None while it changes (the shading pass then samples the lightmaps itself,
+        with their gains). While the gains change (a dimmer drag) the sum keeps the gains it
+        has and the pass adds the lightmaps times the change."""
         if self.illum is None or not self.gpu.baked_ids:
             return None
         gains = self._baked_gains(state)
-        key = (float(state.time), gains.tobytes())
-        count = self._baked_still[1] + 1 if self._baked_still[0] == key else 1
-        self._baked_still = (key, count)
+        time_key, gain_key = float(state.time), gains.tobytes()
+        prev_time, prev_gains, count, gain_count = self._baked_still
+        count = count + 1 if prev_time == time_key else 1
+        gain_count = gain_count + 1 if prev_gains == gain_key else 1
+        self._baked_still = (time_key, gain_key, count, gain_count)
         if count < ILLUM_MAP_STILL_FRAMES:
             return None
-        return key, gains
+        return time_key, gains, gain_count < ILLUM_MAP_STILL_FRAMES
 
     def _cached_lights(
         self,
         lights: list[AnyLight],
         shadow_slots: dict[str, Any],
         stats: FrameStats,
-        baked: tuple[Any, NDArray[np.float32]] | None,
+        baked: tuple[Any, NDArray[np.float32], bool] | None,
     ) -> set[str]:
         """Ids of the lights served from the illuminance map this frame (the rule is in
-        illum_map.py), after bringing the map up to date (with the `baked` term folded
-        in, when given)."""
+        illum_map.py), after bringing the map up to date (with the `baked` term of
+        `_folded_baked` in its sum, when given)."""
         if self.illum is None:
             return set()
         still: dict[str, tuple[Any, int, bytes, int]] = {}
@@ -558,9 +567,17 @@ class GlEngine:
             return defines
 
         triples = [(i, k, gains[i]) for i, k in chosen]
-        self._dimmed = self.illum.update(triples, render_one, baked, reading), []
-        if self.cg_illum is not None:
-            self._dimmed = self._dimmed[0], self.cg_illum.update(triples, render_one, None, reading)
+        term = None if baked is None else baked[:2]
+        dimming = baked is not None and baked[2]
+        surface, self._baked_rest = self.illum.update(
+            triples, render_one, term, reading, baked_reading=dimming
+        )
+        cg = (
+            []
+            if self.cg_illum is None
+            else self.cg_illum.update(triples, render_one, None, reading)[0]
+        )
+        self._dimmed = surface, cg
         stats.lights_cached = len(chosen)
         stats.lights_dimmed = len(self._dimmed[0])
         after = self.illum.renders + (self.cg_illum.renders if self.cg_illum else 0)
@@ -653,7 +670,16 @@ class GlEngine:
         stats.shadow_tiles_rendered = self.shadows.renders - before
         folded = self._folded_baked(state)
         stats.baked_folded = folded is not None
+        self._baked_rest = None
         cached = self._cached_lights(lights, shadow_slots, stats, folded)
+        # what the pass multiplies the baked lightmaps by: their gains, or with the
+        # lightmaps in the sum the change of the gains since (a dimmer drag), or nothing
+        if self.gpu.baked is None:
+            self._baked_pass = None
+        elif folded is None:
+            self._baked_pass = self._baked_gains(state)
+        else:
+            self._baked_pass = self._baked_rest
         # slot order: lights evaluated per pixel first, then those the illuminance map holds
         # (real surfaces stop before them), then shells of culled emitters (dark, but drawn)
         live = [x for x in lights if x.id not in cached]
@@ -667,7 +693,7 @@ class GlEngine:
             "N_LIVE": len(live),
             "N_MAT": len(self.scene.materials),
             "N_CG": len(self.scene.cg_objects),
-            "N_BAKED": 0 if folded else len(self.gpu.baked_ids),
+            "N_BAKED": 0 if self._baked_pass is None else len(self.gpu.baked_ids),
             "N_CACHED": int(bool(cached) or folded is not None),
             "CACHED_CG": bool(cached) and self.cg_illum is not None,
             "N_DIMMED": len(self._dimmed[0]),
@@ -867,9 +893,9 @@ class GlEngine:
                 u[f"u_dimmed{suffix}_gain"] = np.asarray(
                     [g for _, g in dimmed], np.float32
                 ).tobytes()
-        if self.gpu.baked is not None and not folded:
+        if self._baked_pass is not None:
             bind("u_baked", self.gpu.baked)
-            u["u_baked_gain"] = self._baked_gains(state).tobytes()
+            u["u_baked_gain"] = self._baked_pass.tobytes()
         return u
 
     @staticmethod

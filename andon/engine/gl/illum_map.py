@@ -5,10 +5,10 @@ Two maps exist: the surface model's, in its lightmap atlas, and (when the scene 
 objects) the CG objects', in an atlas of one chart per triangle (`lightmap.triangle_atlas`).
 Each cached light has its own texel map per atlas at unit gain, rendered once when it
 becomes still (with its shadows) and kept while it stays still; the shading passes read the
-sum of the cached maps times their gains. Baked lightmaps whose gains (scale · colour) and
-keyframe time are still are added into the surface sum, sampled bilinearly at its texel
-centres, so the pass fetches one texture instead of two. Shells always get every light per
-pixel.
+sum of the cached maps times their gains. Baked lightmaps whose keyframe time is still are
+added into the surface sum times their gains (scale · colour), sampled bilinearly at its
+texel centres, so the pass fetches one texture instead of two; their gains change as a
+light's do. Shells always get every light per pixel.
 
 Everything stays on the GPU: a light's map is its texels pass, padded by drawing each
 triangle again grown by `PAD_TEXELS` in uv (positions extrapolated along the triangle's own
@@ -56,6 +56,8 @@ _MAX_MITER = 3.0
 # far below half a code value of any response curve
 FOLDS_MAX = 64
 FOLD_MIN_RATIO = 0.25
+# the baked lightmaps' place among the summed lights (no light id holds a NUL)
+_BAKED = "\0baked"
 
 RenderOne = Callable[[str, Any], dict[str, Any]]
 
@@ -122,7 +124,8 @@ class IlluminanceMap:
         self.sum = self._texture()
         self.sum.filter = (ctx.LINEAR, ctx.LINEAR)
         self._sum_fbo = ctx.framebuffer([self.sum])
-        self._gains: dict[str, NDArray[np.float32]] = {}  # each summed light's gain in it
+        # each summed light's gain in the sum (the baked term's: (n_baked, 3) under _BAKED)
+        self._gains: dict[str, NDArray[np.float32]] = {}
         self._baked_key: Any = None  # the baked term's key in the sum, None: not in it
         self._peaks: dict[str, NDArray[np.float32]] = {}  # their peaks since the last re-sum
         self._folds = 0  # differences added since the last re-sum
@@ -185,17 +188,22 @@ class IlluminanceMap:
         render_one: RenderOne,
         baked: tuple[Any, NDArray[np.float32]] | None = None,
         reading: Collection[str] = (),
-    ) -> list[tuple[Any, NDArray[np.float32]]]:
+        baked_reading: bool = False,
+    ) -> tuple[list[tuple[Any, NDArray[np.float32]]], NDArray[np.float32] | None]:
         """Make the sum texture hold the lights `cached` — (id, key, gain) triples: the
         light's map for `key` at unit gain (rendered when not held) times `gain` (3,) —
         plus, when given, `baked` = (key, gains (n_baked, 3)): the scene's baked lightmaps
-        (as `SceneGpu.update_baked` last uploaded them) times their gains. The lights of
-        `reading` that the sum already holds keep the gain they are in it with; for those
-        whose gain differs, returns (map texture, gain − the gain in the sum), which the
-        shading pass adds per pixel, so a dimmer drag costs a fetch, not a sum.
+        (as `SceneGpu.update_baked` last uploaded them for `key`) times their gains.
+
+        The lights of `reading` (and with `baked_reading` the baked term) that the sum
+        already holds keep the gains they are in it with. Returns, for those lights whose
+        gain differs, (a bilinear sampler of the light's map, gain − its gain in the sum),
+        and for the baked term the gains − its gains in the sum (None where they agree),
+        which the shading pass adds per pixel: a dimmer drag costs a fetch, not a sum.
         `render_one(light_id, program)` sets a program's uniforms and textures for one
         light at unit gain (positions relative to the scene anchor) and returns the
-        program's defines. The sum stays within FOLDS_MAX roundings of summing afresh."""
+        program's defines. The sum stays within the bound of FOLDS_MAX of itself summed
+        afresh."""
         wanted = {i: key for i, key, _ in cached}
         live = {i: np.asarray(g, dtype=np.float32) for i, _, g in cached}
         full = False
@@ -207,42 +215,53 @@ class IlluminanceMap:
         for light_id, key, _ in cached:
             if light_id not in self._maps:
                 self._maps[light_id] = (key, *self._render(light_id, render_one))
+        baked_key = None
+        if baked is not None and self.gpu.baked is not None:
+            baked_key = baked[0]
+            live[_BAKED] = np.asarray(baked[1], dtype=np.float32)
+        if self._baked_key is not None and baked_key != self._baked_key:
+            full = True  # the sum holds the lightmaps of another time, or none are wanted
+            self._gains.pop(_BAKED, None)
+        keep = set(reading) | ({_BAKED} if baked_reading else set())
         target = {
-            i: self._gains[i] if i in reading and i in self._gains else g for i, g in live.items()
+            i: self._gains[i] if i in keep and i in self._gains else g for i, g in live.items()
         }
-        baked_key = None if baked is None else baked[0]
         # a new texture holds anything: the first sum with something in it starts cleared
-        full = full or baked_key != self._baked_key or (not self._summed and bool(target))
-        adds: list[tuple[Any, NDArray[np.float32]]] = []
+        full = full or (not self._summed and bool(target))
+        adds: list[tuple[str, NDArray[np.float32]]] = []
         peaks = dict(self._peaks)
         for i, g in target.items():
-            old = self._gains.get(i, np.zeros(3, dtype=np.float32))
+            old = self._gains.get(i, np.zeros_like(g))
             if not np.array_equal(old, g):
                 peak = np.maximum(peaks.get(i, g), g)
                 peaks[i] = peak
                 full = full or not bool(np.all(g >= FOLD_MIN_RATIO * peak))
-                adds.append((self._maps[i][1], g - old))
+                adds.append((i, g - old))
         full = full or self._folds + len(adds) > FOLDS_MAX
         if full:
             self._wait()
-            self._add_to_sum([(self._maps[i][1], g) for i, g in target.items()], baked, True)
+            self._add_to_sum(list(target.items()), clear=True)
             self._folds = 0
             self._summed = True
             peaks = dict(target)
         elif adds:
             self._wait()
-            self._add_to_sum(adds, None, clear=False)
+            self._add_to_sum(adds, clear=False)
             self._folds += len(adds)
         if full or adds:
             self._wait()  # the frame's passes sample the sum
         self._gains = dict(target)
         self._peaks = {i: peaks[i] for i in target}
         self._baked_key = baked_key
-        return [
+        lights = [
             (self._reader(self._maps[i][1]), live[i] - target[i])
             for i in reading
             if i in target and not np.array_equal(live[i], target[i])
         ]
+        rest = None
+        if baked_reading and _BAKED in target and not np.array_equal(live[_BAKED], target[_BAKED]):
+            rest = live[_BAKED] - target[_BAKED]
+        return lights, rest
 
     def _reader(self, tex: Any) -> Any:
         """A sampler reading the map `tex` bilinearly, as the shading pass reads the sum (the
@@ -256,12 +275,9 @@ class IlluminanceMap:
             )
         return self._readers[tex.glo]
 
-    def _add_to_sum(
-        self,
-        maps: list[tuple[Any, NDArray[np.float32]]],
-        baked: tuple[Any, NDArray[np.float32]] | None,
-        clear: bool,
-    ) -> None:
+    def _add_to_sum(self, terms: list[tuple[str, NDArray[np.float32]]], clear: bool) -> None:
+        """Add each (light id or _BAKED, gains) term's texels times its gains to the sum
+        (cleared first with `clear`)."""
         ctx = self.ctx
         fbo = self._sum_fbo
         fbo.use()
@@ -272,25 +288,26 @@ class IlluminanceMap:
         ctx.enable(ctx.BLEND)
         ctx.blend_func = ctx.ONE, ctx.ONE
         try:
-            if maps:
-                if self._add is None:
-                    prog = build_program(ctx, "texels_sum.glsl")
-                    self._add = (prog, ctx.vertex_array(prog, []))
-                prog, vao = self._add
-                prog["u_map"].value = 0
-                for tex, gain in maps:
-                    tex.use(0)
+            for i, gain in terms:
+                if i != _BAKED:
+                    if self._add is None:
+                        prog = build_program(ctx, "texels_sum.glsl")
+                        self._add = (prog, ctx.vertex_array(prog, []))
+                    prog, vao = self._add
+                    self._maps[i][1].use(0)
+                    prog["u_map"].value = 0
                     prog["u_gain"].value = tuple(float(x) for x in gain)
                     vao.render(vertices=3)
-            if baked is not None and self.gpu.baked is not None:
-                n = len(self.gpu.baked_ids)
+                    continue
                 if self._baked is None:
+                    n = len(self.gpu.baked_ids)
                     prog = build_program(ctx, "texels_sum.glsl", {"N_BAKED": n})
                     self._baked = (prog, ctx.vertex_array(prog, []))
                 prog, vao = self._baked
+                assert self.gpu.baked is not None  # update() takes the term only then
                 self.gpu.baked.use(0)
                 prog["u_baked"].value = 0
-                prog["u_baked_gain"].write(np.asarray(baked[1], dtype=np.float32).tobytes())
+                prog["u_baked_gain"].write(np.ascontiguousarray(gain, dtype=np.float32).tobytes())
                 prog["u_texel"].value = (1.0 / self.size[0], 1.0 / self.size[1])
                 vao.render(vertices=3)
         finally:

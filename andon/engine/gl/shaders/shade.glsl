@@ -30,7 +30,7 @@ uniform vec3 u_virtual_e_shell[N_LIGHTS];
 #endif
 #if N_BAKED > 0
 uniform sampler2DArray u_baked;        // lux per texel, one layer per baked light
-uniform vec3 u_baked_gain[N_BAKED];    // scale · colour
+uniform vec3 u_baked_gain[N_BAKED];    // scale · colour (less what the map sum holds)
 #endif
 #if defined LIVE_REDUCED
 uniform sampler2D u_live;              // ΔE of the per-pixel lights at reduced resolution, lux
