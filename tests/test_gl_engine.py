@@ -481,6 +481,64 @@ def test_shadows_agree_away_from_shadow_edges(gl: GlContext, make_bundle: Bundle
         assert_agrees(run_both(gl, scene, state, settings=settings), 0.99)
 
 
+def test_shadow_tiles_keep_their_place_and_give_way_when_room_is_needed(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """Atlas tiles stay with their light while it casts shadows; a light switched off keeps
+    its tiles until a new light needs the room, and when the present lights' runs leave no
+    room they are laid out afresh: every step settles (no tile rendered) to a frame that
+    agrees with the reference, and switching a light off renders no tile."""
+    scene = make_bundle(
+        {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}
+    )
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    view = View(np.full((INTR.height, INTR.width, 3), 90, np.uint8), INTR, DOWN)
+
+    def point(i: int) -> PointLight:
+        return PointLight(id=f"p{i}", position=(0.4 * i - 0.6, 0.1, 1.4 + 0.1 * i), intensity=30.0)
+
+    def spot(i: int) -> SpotLight:
+        return SpotLight(
+            id=f"s{i}",
+            position=(0.5 * i - 0.5, -0.6, 1.6),
+            direction=(0.0, 0.4, -1.0),
+            intensity=60.0,
+            outer_angle=35,
+            inner_angle=25,
+        )
+
+    def lit(*lights: PointLight | SpotLight) -> LightingState:
+        return LightingState(lights=lights)
+
+    p0, p1, p2, p3, p4 = (point(i) for i in range(5))
+    s0, s1, s2 = spot(0), spot(1), spot(2)
+    off = p0.model_copy(update={"enabled": False})
+    runs = [
+        [
+            lit(p0, p1, p2, p3),  # 24 tiles in a 5 × 5 atlas
+            lit(off, p1, p2, p3),  # p0 keeps its six
+            lit(off, p1, p2, p3, p4),  # p4 needs them: p0 gives way
+            lit(p0, p1, p2, p3, p4),  # 30 tiles: a larger atlas, laid out afresh
+        ],
+        [
+            lit(p1, s0, p2, s1, p3, s2),  # 21 tiles in a 5 × 5 atlas, whose free cells ...
+            lit(p1, p2, p3, p4),  # ... with the spots gone hold no run of six
+        ],
+    ]
+    for steps, cells in zip(runs, (30, 25), strict=True):
+        with GlEngine(bundle, context=gl) as engine:
+            for i, state in enumerate(steps):
+                for k in range(8):  # one light a frame reaches full resolution
+                    out = engine.relight([view], state.model_copy(update={"version": 10 * i + k}))
+                    if state is steps[1] and cells == 30:  # p0 switched off
+                        assert engine.stats.shadow_tiles_rendered == 0
+                assert engine.stats.shadow_tiles_rendered == 0  # settled: no tiles fight
+                a = compare(out[0], ref.relight([view], state)[0], view, state, ref)
+                assert_agrees([(out[0], a, view)], 0.99)
+            assert engine.shadows.cols * engine.shadows.rows == cells
+
+
 def test_textures_are_copied_as_memory_where_asked(gl: GlContext) -> None:
     """The copy that clears atlas tiles: all of the source at the offset, nothing else."""
     ctx = gl.ctx

@@ -184,6 +184,8 @@ class ShadowAtlas:
         # what the moving texture holds: light id → (key, first cell, faces drawn)
         self._moving: dict[str, tuple[Any, int, frozenset[int]]] = {}
         self._keys: dict[str, Any] = {}  # each light's key in the last frame
+        # each light's run of atlas tiles (first, count), present or absent (_placement)
+        self._places: dict[str, tuple[int, int]] = {}
         self._programs: dict[bool, tuple[Any, Any]] = {}
         # a light's perspective tiles leave out the back faces of closed parts it is outside
         # of (solids.py) and the supporting faces it is inside of (supporting.py), over an
@@ -216,6 +218,42 @@ class ShadowAtlas:
         self.cols, self.rows = cols, rows
         self._content = [None] * (cols * rows)
         return True
+
+    def _placement(self, lights: list[AnyLight]) -> dict[str, int]:
+        """The first atlas tile of each light's run of tiles. A light keeps its run while
+        it casts shadows, and a light that stops (switched off, culled) keeps it while no
+        other needs the room, so that switching one light off or on re-renders no other
+        light's tiles (nor its own, when they still hold it); absent lights give way
+        oldest first, and only when the present ones cannot fit otherwise are they laid
+        out afresh."""
+        count = {light.id: self._tiles(light) for light in lights}
+        if self._ensure(sum(count.values())):
+            self._places = {}
+        places = {i: r for i, r in self._places.items() if count.get(i, r[1]) == r[1]}
+        cap = self.cols * self.rows
+        for light_id, n in count.items():
+            while light_id not in places:
+                taken = [False] * cap
+                for first, m in places.values():
+                    taken[first : first + m] = [True] * m
+                free = next((f for f in range(cap - n + 1) if not any(taken[f : f + n])), None)
+                if free is not None:
+                    places[light_id] = (free, n)
+                    continue
+                absent = [i for i in places if i not in count]
+                if absent:
+                    del places[absent[0]]
+                    continue
+                # the present lights' runs leave no room: lay them all out afresh
+                places, first = {}, 0
+                for i, m in count.items():
+                    places[i] = (first, m)
+                    first += m
+        # the present lights last: absent ones are given up in the order they left
+        for light_id in count:
+            places[light_id] = places.pop(light_id)
+        self._places = places
+        return {i: places[i][0] for i in count}
 
     @property
     def _moving_res(self) -> int:
@@ -303,10 +341,9 @@ class ShadowAtlas:
         rel_shells = [
             (np.asarray(c, dtype=np.float64) - self.gpu.anchor, r) for c, r in shells or []
         ]
-        need = sum(self._tiles(light) for light in lights)
-        if need == 0:
+        if not lights:
             return {}
-        self._ensure(need)
+        place = self._placement(lights)
         slots: dict[str, ShadowSlot] = {}
         full = self.res
         moving = self._moving_res
@@ -316,14 +353,12 @@ class ShadowAtlas:
         # together do not make one slow frame); the others take moving tiles
         pending: list[tuple[AnyLight, int, Any, set[int], NDArray[np.bool_]]] = []
         upgraded = False
-        tile = 0
         for light in lights:
             idle = self._idle(light, rel_shells)
             key = (*self._key(light), idle.tobytes())
             keys[light.id] = key
             n = self._tiles(light)
-            first = tile
-            tile += n
+            first = place[light.id]
             if self._content[first : first + n] == [(key, k, full) for k in range(n)]:
                 slots[light.id] = self._slot(light, first, full)
                 continue
