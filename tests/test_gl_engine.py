@@ -127,6 +127,15 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
     build_program(gl.ctx, "shadow.glsl").release()
     build_program(gl.ctx, "glare.glsl", {"TAPS": 5}).release()
     build_program(gl.ctx, "glare.glsl", {"TAPS": 1, "COMPOSITE": True}).release()
+    for dimmed in (1, 2):  # lights read from their own maps while their dimmers move
+        read = dict(base, CACHED_CG=True, N_DIMMED=dimmed, N_DIMMED_CG=dimmed)
+        build_program(gl.ctx, "relight.glsl", read).release()
+        build_program(gl.ctx, "forward.glsl", dict(read, LAYER=1)).release()
+        build_program(gl.ctx, "forward.glsl", dict(read, LAYER=2)).release()
+    for maps in range(9):  # the illuminance map's sums
+        build_program(gl.ctx, "texels_sum.glsl", {"N_MAPS": maps, "N_BAKED": 2}).release()
+        if maps:
+            build_program(gl.ctx, "texels_sum.glsl", {"N_MAPS": maps}).release()
     assert {p.name for p in SHADER_DIR.glob("*.glsl")} >= {"relight.glsl", "lights.glsl"}
 
 
@@ -1077,6 +1086,55 @@ def test_a_dimmer_drag_keeps_the_light_in_the_maps(
             out = engine.relight(views, low.model_copy(update={"version": 300 + k}))
         same(out, settled(low))
         assert engine.illum.renders == renders  # type: ignore[union-attr]
+
+
+def test_switching_a_light_off_and_on_renders_nothing_again(gl: GlContext, tmp_path: Path) -> None:
+    """A light switched off keeps its shadow tiles and illuminance maps (out of the sums)
+    and leaves the other lights' tiles where they are: switched on again it is served from
+    the maps that same frame; no tile or map is rendered in either direction, and the frames
+    equal (within float rounding of the sums) an engine that lit the same states afresh."""
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    rig = bundle.scene.rig("hmd")
+    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    ref = ReferenceRelighter(bundle)
+    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    base = demo_state(1.0)
+
+    def switched(state: LightingState, light_id: str, on: bool) -> LightingState:
+        lights = tuple(
+            x.model_copy(update={"enabled": on}) if x.id == light_id else x for x in state.lights
+        )
+        return state.model_copy(update={"lights": lights})
+
+    def settled(state: LightingState) -> list[NDArray[np.uint8]]:
+        with GlEngine(bundle, context=gl) as fresh:
+            for k in range(10):
+                out = fresh.relight(views, state.model_copy(update={"version": k}))
+        return out
+
+    def same(a: list[NDArray[np.uint8]], b: list[NDArray[np.uint8]]) -> None:
+        for x, y in zip(a, b, strict=True):
+            d = np.abs(x.astype(int) - y.astype(int)).max(-1)
+            assert d.max() <= 1 and (d == 0).mean() >= 0.999, (d.max(), (d == 0).mean())
+
+    with GlEngine(bundle, context=gl) as engine:
+        for k in range(10):
+            engine.relight(views, base.model_copy(update={"version": k}))
+        assert engine.stats.lights_cached == 3
+        version = 10
+        for light_id in [x.id for x in base.lights]:
+            for on in (False, True):
+                state = switched(base, light_id, on)
+                for k in range(2):
+                    out = engine.relight(views, state.model_copy(update={"version": version}))
+                    version += 1
+                    stats = engine.stats
+                    assert stats.shadow_tiles_rendered == 0 and stats.illum_map_renders == 0
+                    assert stats.lights_cached == (3 if on else 2), (light_id, on, k)
+                same(out, settled(state))
 
 
 def test_lights_that_stop_together_settle_to_full_resolution_shadows_and_maps(

@@ -85,6 +85,8 @@ TEXTURE_UNITS = {
 # lights in the maps whose gain (intensity · colour) is changing that the shading pass reads
 # from their own maps per pixel; any further ones are folded into the sum every frame
 DIMMED_MAX = 2
+# lights switched off (or culled) whose illuminance maps are kept, the most recent ones
+PARKED_MAX = 4
 
 
 def _slot_defines(
@@ -504,13 +506,19 @@ class GlEngine:
         shadow_slots: dict[str, Any],
         stats: FrameStats,
         baked: tuple[Any, NDArray[np.float32], bool] | None,
+        absent: dict[str, AnyLight],
     ) -> set[str]:
         """Ids of the lights served from the illuminance map this frame (the rule is in
         illum_map.py), after bringing the map up to date (with the `baked` term of
-        `_folded_baked` in its sum, when given)."""
+        `_folded_baked` in its sum, when given). `absent`: the state's lights that are
+        not lit this frame (switched off, culled), by id."""
         if self.illum is None:
             return set()
-        still: dict[str, tuple[Any, int, bytes, int]] = {}
+        # lights switched off or culled keep their record, in the order they left, and
+        # the last PARKED_MAX of them their maps (out of the sums) while they stay the
+        # same: switched on again they rejoin the sums without a render
+        present = {x.id for x in lights}
+        still = {i: r for i, r in self._still.items() if i not in present and i in absent}
         gains = {x.id: self._gain(x) for x in lights}
         for light in lights:
             key, gain = self._map_key(light), gains[light.id].tobytes()
@@ -519,13 +527,20 @@ class GlEngine:
             gain_count = prev[3] + 1 if prev is not None and prev[2] == gain else 1
             still[light.id] = (key, count, gain, gain_count)
         self._still = still
+        parked = {}
+        left = [i for i in still if i not in present]
+        for light_id in left[max(0, len(left) - PARKED_MAX) :]:
+            held = self.illum.key_of(light_id)
+            if held is not None and held[0] == self._map_key(absent[light_id]):
+                parked[light_id] = held
         # a map is kept while its light's geometry and its shadow tiles stay the same; only
         # whole tiles serve the maps: those at full resolution (a light that just stopped
         # reaches them a frame or more later; moving tiles may hold just the faces in view)
         ready = [
             (i, (k, shadow_slots[i].resolution if i in shadow_slots else 0))
             for i, (k, c, _, _) in still.items()
-            if c >= ILLUM_MAP_STILL_FRAMES
+            if i in present
+            and c >= ILLUM_MAP_STILL_FRAMES
             and (i not in shadow_slots or shadow_slots[i].resolution == self.shadows.res)
         ]
         # at most one light enters the maps a frame (lights that stop together do not make
@@ -570,12 +585,12 @@ class GlEngine:
         term = None if baked is None else baked[:2]
         dimming = baked is not None and baked[2]
         surface, self._baked_rest = self.illum.update(
-            triples, render_one, term, reading, baked_reading=dimming
+            triples, render_one, term, reading, baked_reading=dimming, parked=parked
         )
         cg = (
             []
             if self.cg_illum is None
-            else self.cg_illum.update(triples, render_one, None, reading)[0]
+            else self.cg_illum.update(triples, render_one, None, reading, parked=parked)[0]
         )
         self._dimmed = surface, cg
         stats.lights_cached = len(chosen)
@@ -671,7 +686,9 @@ class GlEngine:
         folded = self._folded_baked(state)
         stats.baked_folded = folded is not None
         self._baked_rest = None
-        cached = self._cached_lights(lights, shadow_slots, stats, folded)
+        lit = {x.id for x in lights}
+        absent = {x.id: x for x in state.lights if x.id not in lit}
+        cached = self._cached_lights(lights, shadow_slots, stats, folded, absent)
         # what the pass multiplies the baked lightmaps by: their gains, or with the
         # lightmaps in the sum the change of the gains since (a dimmer drag), or nothing
         if self.gpu.baked is None:

@@ -24,14 +24,16 @@ an emitter's transparency) may change without leaving: maps hold their light at 
 and the sum multiplies, so a held light whose gain is changing (a dimmer drag) stays in the
 sum at the gain it had and the shading pass adds its own map times the change (up to
 engine.DIMMED_MAX lights; further ones add the change to the sum every frame); once the
-gain has stood for `ILLUM_MAP_STILL_FRAMES` frames the change is added to the sum. Its
+gain has stood for `ILLUM_MAP_STILL_FRAMES` frames the change is added to the sum. A light
+switched off (or culled) leaves the sum but keeps its maps while it stays where it is
+(engine.PARKED_MAX of them), so it rejoins without a render. Its
 price is the maps' resolution: bilinear texels blur shadow and cone edges (`andon bench`
 reports the error against the per-pixel path).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Collection
+from collections.abc import Callable, Collection, Mapping
 from typing import Any
 
 import numpy as np
@@ -56,6 +58,8 @@ _MAX_MITER = 3.0
 # far below half a code value of any response curve
 FOLDS_MAX = 64
 FOLD_MIN_RATIO = 0.25
+# maps a sum pass reads (texels_sum.glsl), the baked lightmaps on the unit after them
+MAPS_PER_PASS = 8
 # the baked lightmaps' place among the summed lights (no light id holds a NUL)
 _BAKED = "\0baked"
 
@@ -131,8 +135,7 @@ class IlluminanceMap:
         self._folds = 0  # differences added since the last re-sum
         self._summed = False  # the sum has been cleared once
         self._readers: dict[int, Any] = {}  # map texture → its bilinear sampler
-        self._add: tuple[Any, Any] | None = None
-        self._baked: tuple[Any, Any] | None = None
+        self._sums: dict[tuple[int, bool], tuple[Any, Any]] = {}  # (maps, baked) → program
         self.renders = 0
 
     def _texture(self) -> Any:
@@ -179,8 +182,12 @@ class IlluminanceMap:
 
     def holds(self, light_id: str, key: Any) -> bool:
         """Whether the map of `light_id` is held for exactly `key`."""
+        return self.key_of(light_id) == key
+
+    def key_of(self, light_id: str) -> Any:
+        """The key the map of `light_id` is held for, None when none is."""
         held = self._maps.get(light_id)
-        return held is not None and held[0] == key
+        return None if held is None else held[0]
 
     def update(
         self,
@@ -189,6 +196,7 @@ class IlluminanceMap:
         baked: tuple[Any, NDArray[np.float32]] | None = None,
         reading: Collection[str] = (),
         baked_reading: bool = False,
+        parked: Mapping[str, Any] | None = None,
     ) -> tuple[list[tuple[Any, NDArray[np.float32]]], NDArray[np.float32] | None]:
         """Make the sum texture hold the lights `cached` — (id, key, gain) triples: the
         light's map for `key` at unit gain (rendered when not held) times `gain` (3,) —
@@ -200,18 +208,25 @@ class IlluminanceMap:
         gain differs, (a bilinear sampler of the light's map, gain − its gain in the sum),
         and for the baked term the gains − its gains in the sum (None where they agree),
         which the shading pass adds per pixel: a dimmer drag costs a fetch, not a sum.
-        `render_one(light_id, program)` sets a program's uniforms and textures for one
+        `parked` (id → key): lights absent this frame (switched off, culled) whose maps are
+        kept, out of the sum, while held for these keys, so that they rejoin without a
+        render. `render_one(light_id, program)` sets a program's uniforms and textures for one
         light at unit gain (positions relative to the scene anchor) and returns the
         program's defines. The sum stays within the bound of FOLDS_MAX of itself summed
         afresh."""
         wanted = {i: key for i, key, _ in cached}
         live = {i: np.asarray(g, dtype=np.float32) for i, _, g in cached}
-        full = False
+        kept = parked or {}
         for light_id in list(self._maps):
-            if wanted.get(light_id) != self._maps[light_id][0]:
+            key = self._maps[light_id][0]
+            if wanted.get(light_id) != key and kept.get(light_id) != key:
                 _, tex, fbo = self._maps.pop(light_id)
                 self._spare.append((tex, fbo))
-                full = full or self._gains.pop(light_id, None) is not None
+        # a light that left the sum, or whose map went, is summed afresh without it
+        gone = [i for i in self._gains if i != _BAKED and (i not in wanted or i not in self._maps)]
+        for light_id in gone:
+            del self._gains[light_id]
+        full = bool(gone)
         for light_id, key, _ in cached:
             if light_id not in self._maps:
                 self._maps[light_id] = (key, *self._render(light_id, render_one))
@@ -276,43 +291,60 @@ class IlluminanceMap:
         return self._readers[tex.glo]
 
     def _add_to_sum(self, terms: list[tuple[str, NDArray[np.float32]]], clear: bool) -> None:
-        """Add each (light id or _BAKED, gains) term's texels times its gains to the sum
-        (cleared first with `clear`)."""
+        """Add each (light id or _BAKED, gains) term's texels times its gains to the sum,
+        or with `clear` make the sum exactly their total: MAPS_PER_PASS maps (and the
+        baked lightmaps) a pass, the first written, the others added by blending."""
         ctx = self.ctx
         fbo = self._sum_fbo
         fbo.use()
         fbo.viewport = (0, 0, *self.size)
-        if clear:
-            fbo.clear(0.0, 0.0, 0.0, 0.0)
         ctx.disable(ctx.DEPTH_TEST)
-        ctx.enable(ctx.BLEND)
+        maps = [(i, g) for i, g in terms if i != _BAKED]
+        baked = [g for i, g in terms if i == _BAKED]
+        chunks = [maps[k : k + MAPS_PER_PASS] for k in range(0, len(maps), MAPS_PER_PASS)]
+        if baked and not chunks:
+            chunks = [[]]
+        if not chunks:
+            if clear:
+                fbo.clear(0.0, 0.0, 0.0, 0.0)
+            return
         ctx.blend_func = ctx.ONE, ctx.ONE
         try:
-            for i, gain in terms:
-                if i != _BAKED:
-                    if self._add is None:
-                        prog = build_program(ctx, "texels_sum.glsl")
-                        self._add = (prog, ctx.vertex_array(prog, []))
-                    prog, vao = self._add
-                    self._maps[i][1].use(0)
-                    prog["u_map"].value = 0
-                    prog["u_gain"].value = tuple(float(x) for x in gain)
-                    vao.render(vertices=3)
-                    continue
-                if self._baked is None:
-                    n = len(self.gpu.baked_ids)
-                    prog = build_program(ctx, "texels_sum.glsl", {"N_BAKED": n})
-                    self._baked = (prog, ctx.vertex_array(prog, []))
-                prog, vao = self._baked
-                assert self.gpu.baked is not None  # update() takes the term only then
-                self.gpu.baked.use(0)
-                prog["u_baked"].value = 0
-                prog["u_baked_gain"].write(np.ascontiguousarray(gain, dtype=np.float32).tobytes())
-                prog["u_texel"].value = (1.0 / self.size[0], 1.0 / self.size[1])
+            for k, chunk in enumerate(chunks):
+                if k or not clear:
+                    ctx.enable(ctx.BLEND)
+                else:
+                    ctx.disable(ctx.BLEND)  # the first pass writes every texel of the sum
+                with_baked = bool(baked) and k == 0
+                prog, vao = self._sum_program(len(chunk), with_baked)
+                for unit, (light_id, _) in enumerate(chunk):
+                    self._maps[light_id][1].use(unit)
+                    prog[f"u_map{unit}"].value = unit
+                if chunk:
+                    gains = np.asarray([g for _, g in chunk], dtype=np.float32)
+                    prog["u_gain"].write(gains.tobytes())
+                if with_baked:
+                    assert self.gpu.baked is not None  # update() takes the term only then
+                    self.gpu.baked.use(MAPS_PER_PASS)
+                    prog["u_baked"].value = MAPS_PER_PASS
+                    prog["u_baked_gain"].write(
+                        np.ascontiguousarray(baked[0], dtype=np.float32).tobytes()
+                    )
+                    prog["u_texel"].value = (1.0 / self.size[0], 1.0 / self.size[1])
                 vao.render(vertices=3)
         finally:
             ctx.disable(ctx.BLEND)
             ctx.blend_func = ctx.SRC_ALPHA, ctx.ONE_MINUS_SRC_ALPHA
+
+    def _sum_program(self, maps: int, baked: bool) -> tuple[Any, Any]:
+        key = (maps, baked)
+        if key not in self._sums:
+            defines: dict[str, Any] = {"N_MAPS": maps}
+            if baked:
+                defines["N_BAKED"] = len(self.gpu.baked_ids)
+            prog = build_program(self.ctx, "texels_sum.glsl", defines)
+            self._sums[key] = (prog, self.ctx.vertex_array(prog, []))
+        return self._sums[key]
 
     def release(self) -> None:
         for sampler in self._readers.values():
@@ -323,10 +355,10 @@ class IlluminanceMap:
             vao.release()
             prog.release()
         self._programs.clear()
-        for extra in (self._add, self._baked):
-            if extra is not None:
-                extra[1].release()
-                extra[0].release()
+        for prog, vao in self._sums.values():
+            vao.release()
+            prog.release()
+        self._sums.clear()
         maps = [(t, f) for _, t, f in self._maps.values()] + self._spare
         for tex, fbo in maps:
             fbo.release()
