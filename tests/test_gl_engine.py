@@ -548,6 +548,41 @@ def test_shadow_tiles_keep_their_place_and_give_way_when_room_is_needed(
             assert engine.shadows.cols * engine.shadows.rows == cells
 
 
+def test_a_light_added_past_the_atlas_renders_only_its_own_tiles(
+    gl: GlContext, tmp_path: Path
+) -> None:
+    """A light added past the atlas's size makes a larger atlas that holds the other lights'
+    tiles as they were: they are not rendered again and their lights stay in the
+    illuminance maps, and the settled frame agrees with the reference as the demo's does."""
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    rig = bundle.scene.rig("hmd")
+    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    ref = ReferenceRelighter(bundle)
+    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    base = demo_state(1.0)
+    lamp = PointLight(id="added", position=(0.6, 0.4, 1.9), intensity=40.0)
+    added = base.model_copy(update={"lights": (*base.lights, lamp)})
+    with GlEngine(bundle, context=gl) as engine:
+        for k in range(10):
+            engine.relight(views, base.model_copy(update={"version": k}))
+        cells = engine.shadows.cols * engine.shadows.rows
+        assert cells < 13 + 6  # the demo's tiles and the new cube do not fit
+        for k in range(6):
+            out = engine.relight(views, added.model_copy(update={"version": 10 + k}))
+            # the new light's cube alone: faces in view while it is new, then all six
+            assert engine.stats.shadow_tiles_rendered <= 6
+            assert engine.stats.lights_cached >= 3  # the demo's lights stay in the maps
+        assert engine.shadows.cols * engine.shadows.rows > cells
+        assert engine.stats.lights_cached == 4 and engine.stats.shadow_tiles_rendered == 0
+    for o, r, v in zip(out, ref.relight(views, added), views, strict=True):
+        a = compare(o, r, v, added, ref)
+        assert a.unexplained <= 0.0005 * o.shape[0] * o.shape[1], a
+        assert a.interior_within_1 >= 0.999, a
+
+
 def test_textures_are_copied_as_memory_where_asked(gl: GlContext) -> None:
     """The copy that clears atlas tiles: all of the source at the offset, nothing else."""
     ctx = gl.ctx
@@ -555,8 +590,10 @@ def test_textures_are_copied_as_memory_where_asked(gl: GlContext) -> None:
     a, b = ctx.framebuffer(depth_attachment=src), ctx.framebuffer(depth_attachment=dst)
     try:
         a.clear(depth=1.0)
+        a.clear(depth=0.5, viewport=(4, 0, 4, 4))
         b.clear(depth=0.25)
         assert gl.copy_texture(src, dst, 16, 8)  # OpenGL 4.5 here: the fast path is in use
+        assert gl.copy_texture(src, dst, 2, 1, (4, 0, 3, 2))  # part of it
         got = np.frombuffer(dst.read(), np.float32).reshape(16, 32)
     finally:
         gl.park()
@@ -564,6 +601,8 @@ def test_textures_are_copied_as_memory_where_asked(gl: GlContext) -> None:
             x.release()
     want = np.full((16, 32), 0.25, np.float32)
     want[8:12, 16:24] = 1.0
+    want[8:12, 20:24] = 0.5
+    want[1:3, 2:5] = 0.5
     np.testing.assert_allclose(got, want, atol=1e-6)
 
 

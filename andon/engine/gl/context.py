@@ -137,16 +137,26 @@ class GlContext:
         else:
             self.ctx.finish()
 
-    def copy_texture(self, source: Any, target: Any, x: int, y: int) -> bool:
-        """Copy all of 2D texture `source` (a moderngl texture) into `target` at texel
-        (x, y), as memory (OpenGL 4.3 glCopyImageSubData; the formats must match). False,
-        copying nothing, where the GL has no such copy. Owner thread only."""
+    def copy_texture(
+        self,
+        source: Any,
+        target: Any,
+        x: int,
+        y: int,
+        rect: tuple[int, int, int, int] | None = None,
+    ) -> bool:
+        """Copy 2D texture `source` (a moderngl texture), all of it or its texels `rect`
+        (x, y, width, height), into `target` at texel (x, y), as memory (OpenGL 4.3
+        glCopyImageSubData; the formats must match). False, copying nothing, where the GL
+        has no such copy. Owner thread only."""
         self.check_thread()
         if self._copy is None:
             return False
-        w, h = source.size
+        sx, sy, w, h = rect or (0, 0, *source.size)
         texture_2d = 0x0DE1
-        self._copy(source.glo, texture_2d, 0, 0, 0, 0, target.glo, texture_2d, 0, x, y, 0, w, h, 1)
+        self._copy(
+            source.glo, texture_2d, 0, sx, sy, 0, target.glo, texture_2d, 0, x, y, 0, w, h, 1
+        )
         return True
 
     @property

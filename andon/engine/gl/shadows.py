@@ -147,15 +147,16 @@ class ShadowAtlas:
     """The depth atlas and the per-light cache. Owned by the engine on its GL thread.
     `copy_texture` (GlContext.copy_texture) clears an atlas tile by copying a cleared one
     over it, as memory: llvmpipe clears a scissored part of a texture by drawing over it,
-    ≈ 6× slower (a 1024² tile: 2.4 ms against 0.4 ms); None, or a GL without the copy:
-    the scissored clear."""
+    ≈ 6× slower (a 1024² tile: 2.4 ms against 0.4 ms), and moves the tiles it holds into
+    a larger atlas when lights are added past its size; None, or a GL without the copy:
+    the scissored clear, and a larger atlas renders every tile again."""
 
     def __init__(
         self,
         ctx: Any,
         gpu: SceneGpu,
         settings: GpuSettings,
-        copy_texture: Callable[[Any, Any, int, int], bool] | None = None,
+        copy_texture: Callable[..., bool] | None = None,
     ) -> None:
         self.ctx = ctx
         self._copy_texture = copy_texture
@@ -208,16 +209,38 @@ class ShadowAtlas:
         return 6 if self.settings.shadow_kind == "cube" else 2
 
     def _ensure(self, tiles: int) -> bool:
-        """Make the atlas hold `tiles`; True when it was (re)allocated."""
+        """Make the atlas hold `tiles`; True when what it held was lost. A larger atlas
+        gets the tiles of the one before copied to the same tile numbers (as memory: the
+        same texels), so lights added past its size render only their own tiles."""
         if self.texture is not None and self.cols * self.rows >= tiles:
             return False
         cols = max(1, math.ceil(math.sqrt(tiles)))
         rows = max(1, math.ceil(tiles / cols))
-        self._release_textures()
-        self.texture, self.fbo = self._depth_target(cols * self.res, rows * self.res)
+        texture, fbo = self._depth_target(cols * self.res, rows * self.res)
+        content: list[tuple[Any, int, int] | None] = [None] * (cols * rows)
+        kept = False
+        if self.texture is not None and self._copy_texture is not None:
+            kept = True
+            for i, held in enumerate(self._content):
+                if held is None:
+                    continue
+                old = ((i % self.cols) * self.res, (i // self.cols) * self.res)
+                new = ((i % cols) * self.res, (i // cols) * self.res)
+                rect = (*old, self.res, self.res)
+                if not self._copy_texture(self.texture, texture, *new, rect):
+                    kept = False
+                    break
+                content[i] = held
+        if kept:
+            self.fbo.release()
+            self.texture.release()
+        else:
+            self._release_textures()
+            content = [None] * (cols * rows)
+        self.texture, self.fbo = texture, fbo
         self.cols, self.rows = cols, rows
-        self._content = [None] * (cols * rows)
-        return True
+        self._content = content
+        return not kept
 
     def _placement(self, lights: list[AnyLight]) -> dict[str, int]:
         """The first atlas tile of each light's run of tiles. A light keeps its run while
