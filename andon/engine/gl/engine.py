@@ -780,6 +780,7 @@ class GlEngine:
                 prepassed=prepass,
             )
             t4 = self._sync()
+            self._unbind_dimmed()
             if glare:
                 self.forward.glare(regions, t, sigma, state.glare.strength, w)
         else:
@@ -801,6 +802,7 @@ class GlEngine:
             ctx.disable(ctx.DEPTH_TEST)
             vao.render(vertices=3)
             t4 = self._sync()
+            self._unbind_dimmed()
             if glare:
                 sx, sy = sigma_pixels(state.glare.sigma, views[0].intrinsics)
                 self.glare.run(
@@ -914,6 +916,13 @@ class GlEngine:
             bind("u_baked", self.gpu.baked)
             u["u_baked_gain"] = self._baked_pass.tobytes()
         return u
+
+    def _unbind_dimmed(self) -> None:
+        """Take the dimmed maps' samplers off their units once the shading pass is drawn
+        (a sampler bound to a unit overrides the filtering of whatever is bound there)."""
+        for suffix, dimmed in zip(("", "_cg"), self._dimmed, strict=True):
+            for k, (sampler, _) in enumerate(dimmed):
+                sampler.clear(TEXTURE_UNITS[f"u_dimmed{suffix}{k}"])
 
     @staticmethod
     def _apply(prog: Any, uniforms: dict[str, Any]) -> None:

@@ -216,10 +216,10 @@ class IlluminanceMap:
         afresh."""
         wanted = {i: key for i, key, _ in cached}
         live = {i: np.asarray(g, dtype=np.float32) for i, _, g in cached}
-        kept = parked or {}
+        parked_keys = parked or {}
         for light_id in list(self._maps):
             key = self._maps[light_id][0]
-            if wanted.get(light_id) != key and kept.get(light_id) != key:
+            if wanted.get(light_id) != key and parked_keys.get(light_id) != key:
                 _, tex, fbo = self._maps.pop(light_id)
                 self._spare.append((tex, fbo))
         # a light that left the sum, or whose map went, is summed afresh without it
