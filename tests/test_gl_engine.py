@@ -459,13 +459,15 @@ def test_still_baked_lightmaps_fold_into_the_illuminance_map(
     )
     with GlEngine(bundle, GpuSettings(illum_map_resolution=256), context=gl) as engine:
         folded, sampled = [], []
-        for k, s in enumerate((state, state, state, dimmed, dimmed, dimmed, dark, dark)):
+        for k, s in enumerate([state] * 3 + [dimmed] * 8 + [dark] * 18):
             out = engine.relight([view], s.model_copy(update={"version": k}))[0]
             folded.append(engine.stats.baked_folded)
             sampled.append(engine.stats.variant["N_BAKED"] > 0)
             assert_agrees([(out, compare(out, ref.relight([view], s)[0], view, s, ref), view)])
-    assert folded == [False] + [True] * 7
-    assert sampled == [True, False, False, True, False, False, True, False]
+    assert folded == [False] + [True] * 28
+    # edits three and eight frames apart count as steps of one movement (settle.py): each
+    # gain is read from the lightmaps until it has stood twice as long, then summed
+    assert sampled == [True] + [False] * 2 + [True] * 5 + [False] * 3 + [True] * 15 + [False] * 3
 
 
 def test_shadows_agree_away_from_shadow_edges(gl: GlContext, make_bundle: BundleMaker) -> None:
@@ -1125,6 +1127,48 @@ def test_a_dimmer_drag_keeps_the_light_in_the_maps(
             out = engine.relight(views, low.model_copy(update={"version": 300 + k}))
         same(out, settled(low))
         assert engine.illum.renders == renders  # type: ignore[union-attr]
+
+
+def test_a_light_moved_step_by_step_stays_on_the_moving_path_until_it_stops(
+    gl: GlContext, tmp_path: Path
+) -> None:
+    """A light moved every third frame (the page sends a dragged light's position about ten
+    times a second) gets no full-resolution tiles and no maps between its steps, which the
+    next step would drop; it keeps its moving tile, and once it has stood for twice its step
+    it settles: full-resolution tiles, then its maps, and the frame of an engine that lit the
+    final state afresh."""
+    from andon.engine.bench import moving_state
+    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
+    rig = bundle.scene.rig("hmd")
+    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    ref = ReferenceRelighter(bundle)
+    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    base = demo_state(1.0)
+    with GlEngine(bundle, context=gl) as engine:
+        for k in range(10):
+            engine.relight(views, base.model_copy(update={"version": k}))
+        assert engine.stats.lights_cached == 3
+        tiles = maps = 0
+        for k in range(24):  # eight steps of three frames
+            state = moving_state(base, k // 3 + 1, "table-spot")
+            engine.relight(views, state.model_copy(update={"version": 100 + k}))
+            if k >= 3:
+                assert engine.stats.lights_cached == 2  # the spot stays per pixel
+                tiles += engine.stats.shadow_tiles_rendered
+                maps += engine.stats.illum_map_renders
+        assert maps == 0 and tiles == 7  # one moving tile a step, none between the steps
+        for k in range(8):  # the last step stands
+            out = engine.relight(views, state.model_copy(update={"version": 200 + k}))
+        assert engine.stats.lights_cached == 3
+    with GlEngine(bundle, context=gl) as fresh:
+        for k in range(10):
+            expected = fresh.relight(views, state.model_copy(update={"version": k}))
+    for x, y in zip(out, expected, strict=True):
+        d = np.abs(x.astype(int) - y.astype(int)).max(-1)
+        assert d.max() <= 1 and (d == 0).mean() >= 0.999, (d.max(), (d == 0).mean())
 
 
 def test_switching_a_light_off_and_on_renders_nothing_again(gl: GlContext, tmp_path: Path) -> None:

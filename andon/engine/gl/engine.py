@@ -42,7 +42,7 @@ from andon.engine.gl.cameras import (
 from andon.engine.gl.context import GlContext
 from andon.engine.gl.forward import ForwardPath
 from andon.engine.gl.glare_pass import GlarePass
-from andon.engine.gl.illum_map import ILLUM_MAP_STILL_FRAMES, IlluminanceMap
+from andon.engine.gl.illum_map import IlluminanceMap
 from andon.engine.gl.reach import band_maxima
 from andon.engine.gl.scene_gpu import (
     CLOSED_TABLE_KNOTS,
@@ -50,6 +50,7 @@ from andon.engine.gl.scene_gpu import (
     SceneGpu,
     piecewise_linear_glsl,
 )
+from andon.engine.gl.settle import Stillness, advance
 from andon.engine.gl.shaders import build_program, members
 from andon.engine.gl.shadows import ShadowAtlas
 from andon.engine.glare import sigma_pixels
@@ -276,13 +277,13 @@ class GlEngine:
                 self.cg_illum = IlluminanceMap(
                     self.ctx, self.gpu, self.gpu.cg_atlas_size, 2, self.gl.wait
                 )
-        # each light's map key and frames unchanged, its gain and frames unchanged
-        self._still: dict[str, tuple[Any, int, bytes, int]] = {}
+        # how long each light's map key and its gain have stood (settle.py)
+        self._still: dict[str, tuple[Stillness, Stillness]] = {}
         # (sampler, gain − the gain in the sum) of the maps the pass reads this frame, for the
         # surface map and the CG map
         self._dimmed: tuple[list[tuple[Any, Any]], list[tuple[Any, Any]]] = ([], [])
-        # the baked term's keyframe time and gains, and frames each has been unchanged
-        self._baked_still: tuple[Any, bytes, int, int] = (None, b"", 0, 0)
+        # how long the baked term's keyframe time and gains have stood (settle.py)
+        self._baked_still: tuple[Stillness, Stillness] | None = None
         # gains the pass multiplies the baked lightmaps by this frame (None: the sum holds
         # them as they are)
         self._baked_pass: NDArray[np.float32] | None = None
@@ -484,21 +485,20 @@ class GlEngine:
 
     def _folded_baked(self, state: LightingState) -> tuple[Any, NDArray[np.float32], bool] | None:
         """The baked term for the illuminance map's sum — (keyframe time, gains, whether the
-        gains are changing) — once the time has been the same for ILLUM_MAP_STILL_FRAMES
-        frames; None while it changes (the shading pass then samples the lightmaps itself,
-        with their gains). While the gains change (a dimmer drag) the sum keeps the gains it
-        has and the pass adds the lightmaps times the change."""
+        gains are changing) — once the time counts as stopped (settle.py); None while it
+        changes (the shading pass then samples the lightmaps itself, with their gains).
+        While the gains change (a dimmer drag) the sum keeps the gains it has and the pass
+        adds the lightmaps times the change."""
         if self.illum is None or not self.gpu.baked_ids:
             return None
         gains = self._baked_gains(state)
-        time_key, gain_key = float(state.time), gains.tobytes()
-        prev_time, prev_gains, count, gain_count = self._baked_still
-        count = count + 1 if prev_time == time_key else 1
-        gain_count = gain_count + 1 if prev_gains == gain_key else 1
-        self._baked_still = (time_key, gain_key, count, gain_count)
-        if count < ILLUM_MAP_STILL_FRAMES:
+        prev = self._baked_still
+        when = advance(None if prev is None else prev[0], float(state.time))
+        gain = advance(None if prev is None else prev[1], gains.tobytes())
+        self._baked_still = (when, gain)
+        if not when.settled:
             return None
-        return time_key, gains, gain_count < ILLUM_MAP_STILL_FRAMES
+        return when.value, gains, not gain.settled
 
     def _cached_lights(
         self,
@@ -521,11 +521,11 @@ class GlEngine:
         still = {i: r for i, r in self._still.items() if i not in present and i in absent}
         gains = {x.id: self._gain(x) for x in lights}
         for light in lights:
-            key, gain = self._map_key(light), gains[light.id].tobytes()
             prev = self._still.get(light.id)
-            count = prev[1] + 1 if prev is not None and prev[0] == key else 1
-            gain_count = prev[3] + 1 if prev is not None and prev[2] == gain else 1
-            still[light.id] = (key, count, gain, gain_count)
+            still[light.id] = (
+                advance(None if prev is None else prev[0], self._map_key(light)),
+                advance(None if prev is None else prev[1], gains[light.id].tobytes()),
+            )
         self._still = still
         parked = {}
         left = [i for i in still if i not in present]
@@ -537,10 +537,10 @@ class GlEngine:
         # whole tiles serve the maps: those at full resolution (a light that just stopped
         # reaches them a frame or more later; moving tiles may hold just the faces in view)
         ready = [
-            (i, (k, shadow_slots[i].resolution if i in shadow_slots else 0))
-            for i, (k, c, _, _) in still.items()
+            (i, (k.value, shadow_slots[i].resolution if i in shadow_slots else 0))
+            for i, (k, _) in still.items()
             if i in present
-            and c >= ILLUM_MAP_STILL_FRAMES
+            and k.settled
             and (i not in shadow_slots or shadow_slots[i].resolution == self.shadows.res)
         ]
         # at most one light enters the maps a frame (lights that stop together do not make
@@ -548,7 +548,7 @@ class GlEngine:
         chosen = [x for x in ready if self.illum.holds(*x)]
         # lights held whose gain is changing (a dimmer drag) keep theirs in the sums, and
         # the pass adds their own maps times the change (the rest fold it into the sums)
-        reading = [i for i, _ in chosen if still[i][3] < ILLUM_MAP_STILL_FRAMES][:DIMMED_MAX]
+        reading = [i for i, _ in chosen if not still[i][1].settled][:DIMMED_MAX]
         chosen += [x for x in ready if not self.illum.holds(*x)][:1]
         by_id = {x.id: x for x in lights}
         before = self.illum.renders + (self.cg_illum.renders if self.cg_illum else 0)

@@ -17,18 +17,18 @@ just outside the border rather than black; sums are additive passes. No read-bac
 light that stops costs a few milliseconds, not a stall.
 
 The rule (GpuSettings.illum_map): a light is served from the maps once its position, aim,
-cone and distribution have been the same for `ILLUM_MAP_STILL_FRAMES` frames in a row,
-when the scene has a lightmap atlas, at most one light entering a frame; a light that
-moves goes back to per-pixel evaluation that same frame. Its gain (intensity · colour ·
-an emitter's transparency) may change without leaving: maps hold their light at unit gain
-and the sum multiplies, so a held light whose gain is changing (a dimmer drag) stays in the
-sum at the gain it had and the shading pass adds its own map times the change (up to
-engine.DIMMED_MAX lights; further ones add the change to the sum every frame); once the
-gain has stood for `ILLUM_MAP_STILL_FRAMES` frames the change is added to the sum. A light
-switched off (or culled) leaves the sum but keeps its maps while it stays where it is
-(engine.PARKED_MAX of them), so it rejoins without a render. Its
-price is the maps' resolution: bilinear texels blur shadow and cone edges (`andon bench`
-reports the error against the per-pixel path).
+cone and distribution count as stopped (settle.py: two frames unchanged, or longer for a
+light moved step by step), when the scene has a lightmap atlas, at most one light entering
+a frame; a light that moves goes back to per-pixel evaluation that same frame. Its gain
+(intensity · colour · an emitter's transparency) may change without leaving: maps hold
+their light at unit gain and the sum multiplies, so a held light whose gain is changing (a
+dimmer drag) stays in the sum at the gain it had and the shading pass adds its own map
+times the change (up to engine.DIMMED_MAX lights; further ones add the change to the sum
+every frame); once the gain counts as stopped (the same rule) the change is added to the
+sum. A light switched off (or culled) leaves the sum but keeps its maps while it stays
+where it is (engine.PARKED_MAX of them), so it rejoins without a render. Its price is the
+maps' resolution: bilinear texels blur shadow and cone edges (`andon bench` reports the
+error against the per-pixel path).
 """
 
 from __future__ import annotations
@@ -43,7 +43,6 @@ from andon.engine.gl.scene_gpu import SceneGpu
 from andon.engine.gl.shaders import build_program
 from andon.engine.lightmap import barycentric_2d
 
-ILLUM_MAP_STILL_FRAMES = 2
 # texels by which each triangle is grown around its chart (covers a bilinear footprint)
 PAD_TEXELS = 2.0
 # a grown corner moves at most this many pads (sharp corners would otherwise spike)

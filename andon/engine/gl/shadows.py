@@ -38,6 +38,7 @@ from numpy.typing import NDArray
 
 from andon.engine.geometry import box_corners, photometric_frame
 from andon.engine.gl.scene_gpu import GpuSettings, SceneGpu
+from andon.engine.gl.settle import Stillness, advance
 from andon.engine.gl.shaders import build_program
 from andon.engine.lighting import Emitter, PointLight, SpotLight
 
@@ -184,7 +185,9 @@ class ShadowAtlas:
         self._content: list[tuple[Any, int, int] | None] = []
         # what the moving texture holds: light id → (key, first cell, faces drawn)
         self._moving: dict[str, tuple[Any, int, frozenset[int]]] = {}
-        self._keys: dict[str, Any] = {}  # each light's key in the last frame
+        # each light's key and how long it has stood (settle.py: a light moved step by step
+        # gets full-resolution tiles only once it has stood for longer than its steps)
+        self._still: dict[str, Stillness] = {}
         # each light's run of atlas tiles (first, count), present or absent (_placement)
         self._places: dict[str, tuple[int, int]] = {}
         self._programs: dict[bool, tuple[Any, Any]] = {}
@@ -370,22 +373,23 @@ class ShadowAtlas:
         slots: dict[str, ShadowSlot] = {}
         full = self.res
         moving = self._moving_res
-        keys = {}
-        # first the lights whose full-resolution tiles hold them, or that stood still since
-        # the last frame and get them now (one light a frame, so that lights stopping
-        # together do not make one slow frame); the others take moving tiles
+        stills: dict[str, Stillness] = {}
+        # first the lights whose full-resolution tiles hold them, or that have stood long
+        # enough to count as stopped (settle.py) and get them now (one light a frame, so
+        # that lights stopping together do not make one slow frame); the others take
+        # moving tiles
         pending: list[tuple[AnyLight, int, Any, set[int], NDArray[np.bool_]]] = []
         upgraded = False
         for light in lights:
             idle = self._idle(light, rel_shells)
             key = (*self._key(light), idle.tobytes())
-            keys[light.id] = key
+            still = stills[light.id] = advance(self._still.get(light.id), key)
             n = self._tiles(light)
             first = place[light.id]
             if self._content[first : first + n] == [(key, k, full) for k in range(n)]:
                 slots[light.id] = self._slot(light, first, full)
                 continue
-            if moving == full or (not upgraded and self._keys.get(light.id) == key):
+            if moving == full or (not upgraded and still.settled):
                 slots[light.id] = self._render(light, first, full, set(range(n)), idle, first)
                 self._content[first : first + n] = [(key, k, full) for k in range(n)]
                 upgraded = upgraded or moving < full
@@ -394,7 +398,7 @@ class ShadowAtlas:
             if frusta is not None and n == 6:
                 faces = visible_faces(np.asarray(light.position, dtype=np.float64), frusta)
             pending.append((light, first, key, faces, idle))
-        self._keys = keys
+        self._still = stills
         if not pending:
             return slots
         # moving tiles. Held where the moving texture has each such light's faces for its
