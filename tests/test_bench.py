@@ -127,8 +127,9 @@ def test_a_dragged_light_moves_alone() -> None:
     from andon.engine.demo import demo_state
 
     base = demo_state(1.0)
-    (row,) = [r for r in FULL_ROWS if r.only]
+    row, stepped = [r for r in FULL_ROWS if r.only]
     assert row.moving and row.only in {light.id for light in base.lights}
+    assert stepped.only == row.only and (row.step, stepped.step) == (1, 3)
     for k in (1, 2):
         state = moving_state(base, k, row.only)
         for before, after in zip(base.lights, state.lights, strict=True):
@@ -164,3 +165,17 @@ def test_a_dimmed_light_changes_its_intensity_alone() -> None:
                 assert after.intensity == before.intensity
         assert state.version == base.version + k
     assert len(seen) == 29  # a new value every frame
+
+
+def test_a_light_dragged_in_steps_stands_between_them() -> None:
+    from andon.engine.bench import FULL_ROWS, row_state
+    from andon.engine.demo import demo_state
+
+    (row,) = [r for r in FULL_ROWS if r.step > 1]
+    base = demo_state(1.0)
+    seen = [row_state(row, base, k) for k in range(9)]
+    spots = [next(x for x in s.lights if x.id == row.only).position for s in seen]
+    moved = [spots[k] != spots[k - 1] for k in range(1, 9)]
+    assert moved == [False, False, True, False, False, True, False, False]  # every third
+    assert spots[0] != base.light(row.only).position
+    assert len({s.version for s in seen}) == 9  # every frame is a new state

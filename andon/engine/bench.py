@@ -53,6 +53,9 @@ class Row:
     only: str | None = None
     # the light of this id has its dimmer moved every frame, the others stand
     dimmed: str | None = None
+    # moving rows: the lights move every `step` frames (the page sends a dragged light's
+    # position about ten times a second, a few frames apart)
+    step: int = 1
 
 
 FULL_ROWS = (
@@ -101,6 +104,13 @@ FULL_ROWS = (
     Row("CG objects lit per pixel (no CG map), still", {"cg_map": False}),
     Row("default, lights moving 6 frames then still 6", {}, cycle=6),
     Row("the table spot dragged, the other lights still", {}, moving=True, only="table-spot"),
+    Row(
+        "the table spot dragged in steps of three frames, the other lights still",
+        {},
+        moving=True,
+        only="table-spot",
+        step=3,
+    ),
     Row("the table spot's dimmer moving, the lights still", {}, dimmed="table-spot"),
     # an HMD's views change every frame; "× default" is then the price of that against the
     # rows above, whose views stand still
@@ -183,6 +193,22 @@ def moving_state(base: LightingState, k: int, only: str | None = None) -> Lighti
         offset = np.array([0.03 * math.cos(a), 0.03 * math.sin(a), 0.0])
         lights.append(light.model_copy(update={"position": tuple(np.add(light.position, offset))}))
     return base.model_copy(update={"lights": tuple(lights), "version": base.version + k})
+
+
+def row_state(row: Row, state: LightingState, k: int) -> LightingState:
+    """The state frame k of `row` relights: `state` still, its lights moving (every
+    `row.step` frames; only `row.only`, when given), in the row's cycle of moving and
+    standing, or with the dimmer of `row.dimmed` moving; a new version every frame."""
+    if row.cycle:
+        # moving, or standing where the last move left the lights
+        last = k if (k // row.cycle) % 2 == 0 else (k // row.cycle) * row.cycle - 1
+        return moving_state(state, last + 1).model_copy(update={"version": k})
+    if row.moving:
+        moved = moving_state(state, k // row.step + 1, row.only)
+        return moved.model_copy(update={"version": state.version + k + 1})
+    if row.dimmed:
+        return dimmed_state(state, k + 1, row.dimmed)
+    return state.model_copy(update={"version": k})
 
 
 def dimmed_state(base: LightingState, k: int, light_id: str) -> LightingState:
@@ -461,17 +487,7 @@ class Bench:
 
         def frame(k: int) -> list[NDArray[np.uint8]]:
             views = path[k % len(path)] if row.path else path[0]
-            if row.cycle:
-                # moving, or standing where the last move left the lights
-                last = k if (k // row.cycle) % 2 == 0 else (k // row.cycle) * row.cycle - 1
-                s = moving_state(state, last + 1).model_copy(update={"version": k})
-            elif row.moving:
-                s = moving_state(state, k + 1, row.only)
-            elif row.dimmed:
-                s = dimmed_state(state, k + 1, row.dimmed)
-            else:
-                s = state.model_copy(update={"version": k})
-            return list(engine.relight(views, s))
+            return list(engine.relight(views, row_state(row, state, k)))
 
         return frame
 
@@ -516,6 +532,7 @@ class Bench:
             "camera_path": row.path,
             "moving_light": row.only,
             "dimmed_light": row.dimmed,
+            "step_frames": row.step,
             "psnr_db": float(min(err)),
             "within_1": float(min(within)),
             "stages_ms": {k: float(np.median(v)) for k, v in stages.items()},
