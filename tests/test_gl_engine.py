@@ -73,6 +73,19 @@ def run_both(
     return [(o, compare(o, r, v, state, ref), v) for o, r, v in zip(out, refs, views, strict=True)]
 
 
+def _demo_views(folder: Path) -> tuple[Any, ReferenceRelighter, list[View]]:
+    """The demo scene (lightmaps at 96²) built under `folder`, its reference, and both eyes'
+    captures at 1 s along its camera path, at a quarter of the rig's resolution."""
+    from andon.engine.demo import build_demo, path_pose, view_poses
+
+    bundle = load_bundle(build_demo(folder / "demo", lightmap_resolution=96))
+    rig = bundle.scene.rig("hmd")
+    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
+    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
+    ref = ReferenceRelighter(bundle)
+    return bundle, ref, [View(ref.capture(intr, p), intr, p) for p in poses]
+
+
 def assert_agrees(results: list[tuple[np.ndarray, object, View]], within: float = 0.999) -> None:
     for _, a, _ in results:
         assert a.unexplained == 0, a  # type: ignore[attr-defined]
@@ -556,14 +569,9 @@ def test_a_light_added_past_the_atlas_renders_only_its_own_tiles(
     """A light added past the atlas's size makes a larger atlas that holds the other lights'
     tiles as they were: they are not rendered again and their lights stay in the
     illuminance maps, and the settled frame agrees with the reference as the demo's does."""
-    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+    from andon.engine.demo import demo_state
 
-    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
-    rig = bundle.scene.rig("hmd")
-    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
-    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
-    ref = ReferenceRelighter(bundle)
-    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    bundle, ref, views = _demo_views(tmp_path)
     base = demo_state(1.0)
     lamp = PointLight(id="added", position=(0.6, 0.4, 1.9), intensity=40.0)
     added = base.model_copy(update={"lights": (*base.lights, lamp)})
@@ -1009,14 +1017,9 @@ def test_gl_info_command_reports_the_context() -> None:
 def test_illuminance_map_serves_still_lights_and_moving_ones_per_pixel(
     gl: GlContext, tmp_path: Path
 ) -> None:
-    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+    from andon.engine.demo import demo_state
 
-    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
-    rig = bundle.scene.rig("hmd")
-    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
-    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
-    ref = ReferenceRelighter(bundle)
-    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    bundle, _ref, views = _demo_views(tmp_path)
     exact = GlEngine(bundle, GpuSettings(illum_map=False), context=gl)
     cached = GlEngine(bundle, GpuSettings(illum_map_resolution=1024), context=gl)
     with exact, cached:
@@ -1065,16 +1068,11 @@ def test_a_dimmer_drag_keeps_the_light_in_the_maps(
     maps times the change and the sum takes the others' changes (and theirs once they stop);
     every frame equals, within float rounding, an engine that rendered the maps for the new
     gains afresh. A gain lowered to a tenth, and a drag longer than FOLDS_MAX, re-sum."""
-    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+    from andon.engine.demo import demo_state
     from andon.engine.gl.engine import DIMMED_MAX
     from andon.engine.gl.illum_map import FOLDS_MAX
 
-    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
-    rig = bundle.scene.rig("hmd")
-    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
-    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
-    ref = ReferenceRelighter(bundle)
-    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    bundle, _ref, views = _demo_views(tmp_path)
     base = demo_state(1.0)
     ids = [x.id for x in base.lights]
     peak = {
@@ -1138,14 +1136,9 @@ def test_a_light_moved_step_by_step_stays_on_the_moving_path_until_it_stops(
     it settles: full-resolution tiles, then its maps, and the frame of an engine that lit the
     final state afresh."""
     from andon.engine.bench import moving_state
-    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+    from andon.engine.demo import demo_state
 
-    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
-    rig = bundle.scene.rig("hmd")
-    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
-    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
-    ref = ReferenceRelighter(bundle)
-    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    bundle, _ref, views = _demo_views(tmp_path)
     base = demo_state(1.0)
     with GlEngine(bundle, context=gl) as engine:
         for k in range(10):
@@ -1176,14 +1169,9 @@ def test_switching_a_light_off_and_on_renders_nothing_again(gl: GlContext, tmp_p
     and leaves the other lights' tiles where they are: switched on again it is served from
     the maps that same frame; no tile or map is rendered in either direction, and the frames
     equal (within float rounding of the sums) an engine that lit the same states afresh."""
-    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+    from andon.engine.demo import demo_state
 
-    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
-    rig = bundle.scene.rig("hmd")
-    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
-    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
-    ref = ReferenceRelighter(bundle)
-    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    bundle, _ref, views = _demo_views(tmp_path)
     base = demo_state(1.0)
 
     def switched(state: LightingState, light_id: str, on: bool) -> LightingState:
@@ -1227,14 +1215,9 @@ def test_lights_that_stop_together_settle_to_full_resolution_shadows_and_maps(
     illuminance map is rendered again with them: the settled frame is the frame of an engine
     that renders every shadow tile at full resolution."""
     from andon.engine.bench import moving_state
-    from andon.engine.demo import build_demo, demo_state, path_pose, view_poses
+    from andon.engine.demo import demo_state
 
-    bundle = load_bundle(build_demo(tmp_path / "demo", lightmap_resolution=96))
-    rig = bundle.scene.rig("hmd")
-    poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], 1.0))
-    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
-    ref = ReferenceRelighter(bundle)
-    views = [View(ref.capture(intr, p), intr, p) for p in poses]
+    bundle, _ref, views = _demo_views(tmp_path)
     final = moving_state(demo_state(1.0), 3)
     moved = GlEngine(bundle, context=gl)
     still = GlEngine(bundle, GpuSettings(shadow_moving_resolution=0), context=gl)
