@@ -1361,6 +1361,87 @@ def test_illuminance_map_of_a_smooth_light_matches_per_pixel(
     assert (d.max(-1) <= 1).mean() >= 0.999 and d.max() <= 2
 
 
+def test_lights_without_shadows_enter_the_maps(gl: GlContext, tmp_path: Path) -> None:
+    """Each demo light with its shadows switched off (a box on the operator page) enters
+    the illuminance maps like the others: the texels program of such a light reads fewer
+    rows of its uniforms (the compiler drops the shadow rows), which were written whole and
+    failed the frame. The frames match the per-pixel path as the demo's maps do."""
+    from andon.engine.demo import demo_state
+
+    bundle, _ref, views = _demo_views(tmp_path)
+    base = demo_state(1.0)
+    for light_id in [x.id for x in base.lights]:
+        lights = tuple(
+            x.model_copy(update={"shadows": False}) if x.id == light_id else x for x in base.lights
+        )
+        state = base.model_copy(update={"lights": lights})
+        exact = GlEngine(bundle, GpuSettings(illum_map=False), context=gl)
+        cached = GlEngine(bundle, context=gl)
+        with exact, cached:
+            for k in range(6):
+                fast = cached.relight(views, state.model_copy(update={"version": k}))
+            assert cached.stats.lights_cached == 3, light_id
+            slow = exact.relight(views, state)
+        for a, b in zip(fast, slow, strict=True):
+            d = np.abs(a.astype(int) - b.astype(int)).max(-1)
+            # as the demo's maps (measured ≥ 0.944 within one code); the unshadowed fairy
+            # lights every bar of the lattice, whose edges the texels blur: mean 0.60
+            assert (d <= 1).mean() >= 0.93 and d.mean() < 0.7, light_id
+
+
+def test_sums_of_more_maps_than_one_pass_reads_match_per_pixel(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """Ten smooth lights in the illuminance map: the sum is made in passes of MAPS_PER_PASS
+    maps (the first written, the rest added), when lights join one by one, when one leaves
+    and the rest are summed afresh, and when one dims below a quarter; every frame matches
+    the per-pixel path as one light's map does."""
+    from andon.engine.gl.illum_map import MAPS_PER_PASS
+
+    v, f = plane(4.0)
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
+    scene = make_bundle({"floor.ply": (v, f)}, lightmap_uv="uv.npy")
+    np.save(scene.parent / "uv.npy", uv)
+    bundle = load_bundle(scene)
+    lights = tuple(
+        PointLight(
+            id=f"p{i}",
+            position=(0.5 * np.cos(i), 0.4 * np.sin(i), 1.0 + 0.05 * i),
+            intensity=12.0,
+            color=(1.0, 0.6 + 0.04 * i, 0.9),
+            shadows=False,
+        )
+        for i in range(10)
+    )
+    assert len(lights) > MAPS_PER_PASS
+    state = LightingState(lights=lights)
+    off = state.model_copy(
+        update={"lights": (lights[0].model_copy(update={"enabled": False}), *lights[1:])}
+    )
+    dim = off.model_copy(
+        update={
+            "lights": (
+                *off.lights[:5],
+                lights[5].model_copy(update={"intensity": 1.0}),
+                *off.lights[6:],
+            )
+        }
+    )
+    view = View(np.full((INTR.height, INTR.width, 3), 40, np.uint8), INTR, DOWN)
+    exact = GlEngine(bundle, GpuSettings(illum_map=False), context=gl)
+    cached = GlEngine(bundle, GpuSettings(illum_map_resolution=512), context=gl)
+    with exact, cached:
+        version = 0
+        for s, frames, held in ((state, 12, 10), (off, 3, 9), (dim, 4, 9)):
+            want = exact.relight([view], s)[0]
+            for _ in range(frames):
+                got = cached.relight([view], s.model_copy(update={"version": version}))[0]
+                version += 1
+            assert cached.stats.lights_cached == held
+            d = np.abs(got.astype(int) - want.astype(int))
+            assert (d.max(-1) <= 1).mean() >= 0.999 and d.max() <= 2, (d.max(), held)
+
+
 def test_a_chart_per_triangle_keeps_cells_apart_and_corners_inside() -> None:
     from andon.engine.lightmap import TRIANGLE_CHART_MARGIN, triangle_atlas
 

@@ -565,7 +565,8 @@ class GlEngine:
             if prog is None:
                 return defines
             uniforms = self._light_uniforms([light], self.gpu.anchor, slots)
-            prog["u_lights"].write(uniforms.tobytes())
+            # the rows the program reads (a light without shadows: not its shadow rows)
+            self._apply(prog, {"u_lights": uniforms.tobytes()})
             unit = 0
             if light.ies is not None and "u_ies" in members(prog):  # not with its curve compiled in
                 self.gpu.ies.use(unit)
