@@ -287,7 +287,6 @@ class GlEngine:
         # gains the pass multiplies the baked lightmaps by this frame (None: the sum holds
         # them as they are)
         self._baked_pass: NDArray[np.float32] | None = None
-        self._baked_rest: NDArray[np.float32] | None = None  # the sum's answer for it
         self.stats = FrameStats()
         self._closed = False
 
@@ -507,13 +506,14 @@ class GlEngine:
         stats: FrameStats,
         baked: tuple[Any, NDArray[np.float32], bool] | None,
         absent: dict[str, AnyLight],
-    ) -> set[str]:
+    ) -> tuple[set[str], NDArray[np.float32] | None]:
         """Ids of the lights served from the illuminance map this frame (the rule is in
         illum_map.py), after bringing the map up to date (with the `baked` term of
-        `_folded_baked` in its sum, when given). `absent`: the state's lights that are
-        not lit this frame (switched off, culled), by id."""
+        `_folded_baked` in its sum, when given), and the baked gains less those the sum
+        holds them with where they differ (IlluminanceMap.update). `absent`: the state's
+        lights that are not lit this frame (switched off, culled), by id."""
         if self.illum is None:
-            return set()
+            return set(), None
         # lights switched off or culled keep their record, in the order they left, and
         # the last PARKED_MAX of them their maps (out of the sums) while they stay the
         # same: switched on again they rejoin the sums without a render
@@ -585,7 +585,7 @@ class GlEngine:
         triples = [(i, k, gains[i]) for i, k in chosen]
         term = None if baked is None else baked[:2]
         dimming = baked is not None and baked[2]
-        surface, self._baked_rest = self.illum.update(
+        surface, baked_rest = self.illum.update(
             triples, render_one, term, reading, baked_reading=dimming, parked=parked
         )
         cg = (
@@ -598,7 +598,7 @@ class GlEngine:
         stats.lights_dimmed = len(self._dimmed[0])
         after = self.illum.renders + (self.cg_illum.renders if self.cg_illum else 0)
         stats.illum_map_renders = after - before
-        return {i for i, _ in chosen}
+        return {i for i, _ in chosen}, baked_rest
 
     def _sync(self) -> float:
         if self.settings.profile:
@@ -686,10 +686,9 @@ class GlEngine:
         stats.shadow_tiles_rendered = self.shadows.renders - before
         folded = self._folded_baked(state)
         stats.baked_folded = folded is not None
-        self._baked_rest = None
         lit = {x.id for x in lights}
         absent = {x.id: x for x in state.lights if x.id not in lit}
-        cached = self._cached_lights(lights, shadow_slots, stats, folded, absent)
+        cached, baked_rest = self._cached_lights(lights, shadow_slots, stats, folded, absent)
         # what the pass multiplies the baked lightmaps by: their gains, or with the
         # lightmaps in the sum the change of the gains since (a dimmer drag), or nothing
         if self.gpu.baked is None:
@@ -697,7 +696,7 @@ class GlEngine:
         elif folded is None:
             self._baked_pass = self._baked_gains(state)
         else:
-            self._baked_pass = self._baked_rest
+            self._baked_pass = baked_rest
         # slot order: lights evaluated per pixel first, then those the illuminance map holds
         # (real surfaces stop before them), then shells of culled emitters (dark, but drawn)
         live = [x for x in lights if x.id not in cached]

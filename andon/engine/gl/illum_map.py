@@ -127,12 +127,12 @@ class IlluminanceMap:
         self.sum = self._texture()
         self.sum.filter = (ctx.LINEAR, ctx.LINEAR)
         self._sum_fbo = ctx.framebuffer([self.sum])
+        self._sum_fbo.clear(0.0, 0.0, 0.0, 0.0)  # a new texture holds anything
         # each summed light's gain in the sum (the baked term's: (n_baked, 3) under _BAKED)
         self._gains: dict[str, NDArray[np.float32]] = {}
         self._baked_key: Any = None  # the baked term's key in the sum, None: not in it
         self._peaks: dict[str, NDArray[np.float32]] = {}  # their peaks since the last re-sum
         self._folds = 0  # differences added since the last re-sum
-        self._summed = False  # the sum has been cleared once
         self._readers: dict[int, Any] = {}  # map texture → its bilinear sampler
         self._sums: dict[tuple[int, bool], tuple[Any, Any]] = {}  # (maps, baked) → program
         self.renders = 0
@@ -240,8 +240,6 @@ class IlluminanceMap:
         target = {
             i: self._gains[i] if i in keep and i in self._gains else g for i, g in live.items()
         }
-        # a new texture holds anything: the first sum with something in it starts cleared
-        full = full or (not self._summed and bool(target))
         adds: list[tuple[str, NDArray[np.float32]]] = []
         peaks = dict(self._peaks)
         for i, g in target.items():
@@ -256,7 +254,6 @@ class IlluminanceMap:
             self._wait()
             self._add_to_sum(list(target.items()), clear=True)
             self._folds = 0
-            self._summed = True
             peaks = dict(target)
         elif adds:
             self._wait()
