@@ -234,9 +234,11 @@ def test_table_and_power_materials_agree(gl: GlContext, make_bundle: BundleMaker
 def test_tables_of_few_knots_are_compiled_in_exactly(
     gl: GlContext, make_bundle: BundleMaker
 ) -> None:
-    """A material whose channels are all tables of few knots is drawn with its curves as
-    constants: the expression equals the curve (float64) at and between its knots, and the
-    frame agrees with the reference with the constants and with the lookup tables alike."""
+    """A material whose channels are all tables of few knots is drawn with its curves and
+    their inverses as constants: the expressions equal the curve (float64) at and between
+    its knots and its inverse at every integer code (flat runs, a dead zone and the
+    saturated top included), and the frame agrees with the reference with the constants
+    and with the lookup tables alike."""
     from andon.engine.gl.scene_gpu import _closed_table_defines
     from andon.engine.response import TableResponse
 
@@ -251,6 +253,10 @@ def test_tables_of_few_knots_are_compiled_in_exactly(
     for k, ch in enumerate(chans):
         expr = defines[f"TABLE_F{k}(e)"].replace("clamp", "np.clip")
         np.testing.assert_allclose(eval(expr, {"np": np, "e": e}), ch.forward(e), atol=1e-9)
+        glsl = {"clamp": np.clip, "sign": np.sign, "max": np.maximum}
+        codes = np.arange(256.0)
+        inverse = eval(defines[f"TABLE_I{k}(c)"], glsl, {"c": codes})
+        np.testing.assert_allclose(inverse, ch.inverse(codes), rtol=1e-12, atol=1e-9)
     many = TableResponse(lux=list(np.linspace(0.0, 400.0, 40)), code=list(np.linspace(0, 250, 40)))
     assert _closed_table_defines((many, many, many)) is None  # keeps its lookup table
 

@@ -108,14 +108,35 @@ CLOSED_TABLE_KNOTS = 32
 def _closed_table_defines(channels: tuple[Any, ...]) -> dict[str, str] | None:
     """TABLE_F0..2 (response.glsl): each channel's piecewise-linear curve through its knots
     (`TableResponse.knots`, extrapolations included) as y0 + Σ s_i · clamp(E − x_i, 0, w_i),
-    float literals; None when a channel has too many knots."""
+    float literals, and TABLE_I0..2 its inverse at integer codes (`TableResponse.inverse`),
+    piecewise linear too; None when a channel has too many knots."""
     out: dict[str, str] = {}
     for k, ch in enumerate(channels):
         x, y = ch.knots()
         if len(x) > CLOSED_TABLE_KNOTS:
             return None
         out[f"TABLE_F{k}(e)"] = piecewise_linear_glsl("e", x, y)
+        out[f"TABLE_I{k}(c)"] = _table_inverse_glsl("c", x, y)
     return out
+
+
+def _table_inverse_glsl(arg: str, x: NDArray[np.float64], y: NDArray[np.float64]) -> str:
+    """GLSL of `TableResponse.inverse` at code `arg` for the curve through knots (x_i, y_i)
+    (`TableResponse.knots`: x from 0, y non-decreasing, the last knot the first at the
+    maximum): linear between the knots' codes, a flat run of codes jumping from its start
+    to its end with its midpoint at the run's own code, 0 at and below the first code, the
+    last knot's lux at and above the last code."""
+    terms = []
+    for i in range(len(x) - 1):
+        dx, dy = float(x[i + 1] - x[i]), float(y[i + 1] - y[i])
+        if dy > 0.0:
+            terms.append(f"{dx / dy!r} * clamp(({arg}) - {float(y[i])!r}, 0.0, {dy!r})")
+        elif float(y[i]) == float(y[0]):
+            # a flat run at the first code (a dead zone): that code maps to 0
+            terms.append(f"{dx!r} * max(sign(({arg}) - {float(y[i])!r}), 0.0)")
+        else:
+            terms.append(f"{0.5 * dx!r} * (1.0 + sign(({arg}) - {float(y[i])!r}))")
+    return "(" + " + ".join(terms or ["0.0"]) + ")"
 
 
 def piecewise_linear_glsl(arg: str, x: NDArray[np.float64], y: NDArray[np.float64]) -> str:

@@ -10,6 +10,8 @@
 //   inverse: row `row` of u_inverse holds f⁻¹ at the 256 integer codes — exact, since a
 //            captured pixel is an integer code (read with NEAREST filtering at the texel's
 //            centre: the texel texelFetch would read, faster on llvmpipe).
+// A material whose channels are all tables of few knots has both compiled in instead
+// (TABLE_F0..2, TABLE_I0..2: scene_gpu.py), no lookup.
 // A material's six vec4 travel as a `Curves` value: the deferred pass looks them up by the
 // G-buffer's material index, the forward passes receive them as flat varyings.
 
@@ -82,6 +84,13 @@ vec3 forward3(Curves m, vec3 e) {
 }
 
 vec3 inverse3(Curves m, vec3 c) {
+#if defined TABLE_I0
+    // the inverse of TABLE_F0..2, compiled in as they are (at the integer code, as the
+    // tables' inverse rows are read)
+    vec3 k = floor(clamp(c, 0.0, 255.0) + 0.5);
+    return vec3(TABLE_I0(k.r), TABLE_I1(k.g), TABLE_I2(k.b));
+#else
     return vec3(curve_inverse(m.a[0], m.b[0], c.r), curve_inverse(m.a[1], m.b[1], c.g),
                 curve_inverse(m.a[2], m.b[2], c.b));
+#endif
 }
