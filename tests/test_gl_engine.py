@@ -489,6 +489,36 @@ def test_still_baked_lightmaps_fold_into_the_illuminance_map(
     assert sampled == [True] + [False] * 2 + [True] * 5 + [False] * 3 + [True] * 15 + [False] * 3
 
 
+def test_a_baked_light_at_scale_zero_joins_the_sum_and_leaves_it(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """A baked light whose dimmer stands at zero while its keyframe time is still joins the
+    sum at zero gain (it failed every frame: its peak was never recorded), then rises and
+    falls to zero again: every frame agrees with the reference."""
+    v, f = plane(4.0)
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
+    scene = make_bundle(
+        {"floor.ply": (v, f)},
+        lightmap_uv="uv.npy",
+        baked_lights=[{"id": "lamp", "lightmap": "lamp.npy"}],
+    )
+    np.save(scene.parent / "uv.npy", uv)
+    yy, xx = np.mgrid[0:16, 0:16]
+    np.save(scene.parent / "lamp.npy", np.stack([xx * 3.0, yy * 2.0, xx + yy], -1).astype("f4"))
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    view = View(np.full((INTR.height, INTR.width, 3), 90, np.uint8), INTR, DOWN)
+
+    def at(scale: float) -> LightingState:
+        return LightingState(baked={"lamp": BakedLightState(scale=scale, color=(1.0, 0.5, 0.9))})
+
+    with GlEngine(bundle, GpuSettings(illum_map_resolution=256), context=gl) as engine:
+        for k, s in enumerate([at(0.0)] * 5 + [at(0.6)] * 6 + [at(0.0)] * 6):
+            out = engine.relight([view], s.model_copy(update={"version": k}))[0]
+            assert_agrees([(out, compare(out, ref.relight([view], s)[0], view, s, ref), view)])
+        assert engine.stats.baked_folded
+
+
 def test_shadows_agree_away_from_shadow_edges(gl: GlContext, make_bundle: BundleMaker) -> None:
     scene = make_bundle(
         {"floor.ply": plane(6.0), "block.ply": box((-0.2, -0.2, 0.5), (0.2, 0.2, 0.6))}

@@ -262,7 +262,9 @@ class IlluminanceMap:
         if full or adds:
             self._wait()  # the frame's passes sample the sum
         self._gains = dict(target)
-        self._peaks = {i: peaks[i] for i in target}
+        # a term that neither changed nor was summed afresh keeps its peak; one that joins
+        # at the gain it is held with (zero: a baked light at scale 0) starts at that gain
+        self._peaks = {i: peaks.get(i, g) for i, g in target.items()}
         self._baked_key = baked_key
         lights = [
             (self._reader(self._maps[i][1]), live[i] - target[i])
