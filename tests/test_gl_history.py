@@ -46,6 +46,10 @@ EDITS = (
     "remove",
     "transparency",
     "cone",
+    "aim",
+    "radius",
+    "photometry",
+    "kind",
     "glare",
     "baked",
     "time",
@@ -145,6 +149,24 @@ def _edit(rng: np.random.Generator, state: LightingState, name: str) -> Lighting
         lights[i] = light.model_copy(update={"transparency": float(rng.uniform(0.0, 1.0))})
     elif name == "cone" and isinstance(light, SpotLight):
         lights[i] = light.model_copy(update={"outer_angle": float(rng.uniform(15.0, 60.0))})
+    elif name == "aim":
+        d = rng.normal(0.0, 1.0, 3)
+        update_aim = {"direction": tuple(float(x) for x in d / np.linalg.norm(d))}
+        lights[i] = light.model_copy(update={**update_aim, "roll": float(rng.uniform(0, 360))})
+    elif name == "radius":
+        lights[i] = light.model_copy(update={"radius": float(rng.choice([0.01, 0.05, 0.3]))})
+    elif name == "photometry":
+        # the file on (its candela, or scaled to the intensity), or off
+        ies = None if light.ies else "downlight.ies"
+        intensity = light.intensity if light.intensity is not None else 300.0
+        if ies is not None and rng.integers(2):
+            intensity = None
+        lights[i] = light.model_copy(update={"ies": ies, "intensity": intensity})
+    elif name == "kind":
+        # the same light id as another kind: a new light to the engine under an old name
+        fields = light.model_dump(include={"id", "position", "color", "shadows", "enabled"})
+        fields["intensity"] = 100.0
+        lights[i] = [PointLight, SpotLight, Emitter][int(rng.integers(3))](**fields)
     elif name == "glare":
         sigma, strength = rng.choice([0.0, 0.5, 1.2, 4.0]), rng.choice([0.0, 0.5, 1.0])
         update["glare"] = Glare(sigma=float(sigma), strength=float(strength))
