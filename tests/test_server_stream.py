@@ -37,6 +37,7 @@ from test_server_harness import (
 
 from andon import protocol as p
 from andon.engine.bundle import load_bundle
+from andon.engine.errors import InputError
 from andon.engine.lighting import LightingState, parse_lighting_state
 from andon.engine.reference import View
 from andon.engine.renderer import ReferenceRenderer
@@ -423,6 +424,70 @@ def test_a_client_that_stops_reading_does_not_delay_another(tmp_path: Path, tiny
     assert longest <= 2
     line = next(x for x in metrics.splitlines() if 'reason="slow_client"' in x and "total" in x)
     assert float(line.split()[-1]) > 0
+
+
+class BrokenRenderer(FakeRenderer):
+    """Fails its frames from the `fail_from`-th on (0: every frame) with an internal error,
+    or with the InputError a frame's own bad input gets (`input_error`)."""
+
+    def __init__(self, fail_from: int | None, input_error: bool = False) -> None:
+        super().__init__()
+        self.fail_from, self.input_error, self.closed = fail_from, input_error, False
+
+    def relight(self, views: Sequence[View], state: LightingState) -> list[np.ndarray]:
+        if self.fail_from is not None and self.calls >= self.fail_from:
+            self.calls += 1
+            if self.input_error:
+                raise InputError("views: expected views of one image size", "views")
+            raise KeyError("a half-made cache entry")
+        return super().relight(views, state)
+
+    def close(self) -> None:
+        self.closed = True
+
+
+@pytest.mark.parametrize("kind", ["once", "always", "input"])
+def test_an_internal_render_error_reopens_the_renderer(
+    tmp_path: Path, tiny: Path, kind: str
+) -> None:
+    """A frame whose rendering fails inside the renderer gets `render_failed`, and the
+    scene's renderer is opened afresh (what it kept between frames may be half updated):
+    the next frames are rendered by the new one, the old one is closed. A renderer that
+    fails every frame is reopened at most once in REOPEN_MIN_S; a frame's own bad input
+    (an InputError) reopens nothing."""
+    opened: list[BrokenRenderer] = []
+
+    def factory(_bundle: Any) -> BrokenRenderer:
+        first = not opened
+        fail_from = {"once": 1 if first else None, "always": 0, "input": 1 if first else None}
+        opened.append(BrokenRenderer(fail_from[kind], input_error=kind == "input"))
+        return opened[-1]
+
+    async def go() -> list[p.Message]:
+        ws, _ = await open_stream(running)
+        replies = []
+        for s in range(4):
+            await ws.send(frame(s))
+            replies.append(await recv(ws))
+        await ws.close()
+        return replies
+
+    with running_service(settings_for(tmp_path, tiny), renderer_factory=factory) as running:
+        replies = run(go())
+        with running.client() as c:
+            health = c.get("/api/health").json()
+    kinds = [type(m).__name__ for m in replies]
+    if kind == "once":
+        assert kinds == ["Relit", "Error", "Relit", "Relit"], replies
+        assert replies[1].code == p.RENDER_FAILED and "half-made" in replies[1].message
+        assert len(opened) == 2 and opened[0].closed and opened[1].calls == 2
+        assert health["renderers_reopened"] == 1
+    elif kind == "always":
+        assert kinds == ["Error"] * 4, replies
+        assert len(opened) == 2 and health["renderers_reopened"] == 1
+    else:
+        assert kinds == ["Relit", "Error", "Error", "Error"], replies
+        assert len(opened) == 1 and health["renderers_reopened"] == 0
 
 
 def test_a_client_vanishing_mid_frame_does_not_disturb_others(service: Running) -> None:

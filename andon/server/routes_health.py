@@ -32,6 +32,7 @@ async def health(request: Request) -> dict[str, Any]:
         "sessions": len(svc.sessions.sessions),
         "control_subscribers": len(svc.hub.subscribers),
         "frames_rendered": svc.worker.frames_rendered,
+        "renderers_reopened": svc.worker.renderers_reopened,
         "frame_queue": svc.worker.queued_frames,
         "protocol": PROTOCOL_VERSION,
         "auth": svc.guard.describe(),

@@ -6,7 +6,9 @@ session tells its client "dropped: busy") instead of growing. Scene activations 
 (illuminance probes, previews) go through a second small queue; activations run before
 anything else, and calls alternate with frames so an operator's page is never starved by
 streaming HMDs. Each frame is rendered against one immutable lighting-state snapshot taken
-when its render starts; the result names that snapshot's version.
+when its render starts; the result names that snapshot's version. A frame that fails
+inside the renderer (not on its own input) has the scene's renderer opened afresh, at most
+once in REOPEN_MIN_S, so that what the engine keeps between frames starts clean.
 
 Nothing here is called on the event loop except the non-blocking `submit_*` methods, which
 return `concurrent.futures.Future` objects to be awaited with `asyncio.wrap_future`.
@@ -29,6 +31,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from andon.engine.bundle import SceneBundle, load_bundle
+from andon.engine.errors import InputError
 from andon.engine.lighting import LightingState
 from andon.engine.reference import ReferenceRelighter, View
 from andon.engine.renderer import Renderer, RendererKind, open_renderer
@@ -37,6 +40,12 @@ log = logging.getLogger("andon.server")
 
 T = TypeVar("T")
 RendererFactory = Callable[[SceneBundle], Renderer]
+
+# After an internal error in the renderer (not one of the frame's input) the active scene's
+# renderer is opened afresh, at most once in this many seconds: what it keeps between
+# frames may hold a half-made update, and a state it cannot render at all must not make
+# every frame pay for opening another.
+REOPEN_MIN_S = 10.0
 
 
 class SceneChanged(Exception):
@@ -125,6 +134,8 @@ class EngineWorker:
         self.renderer_name = "none"
         self.scene_id: str | None = None
         self.frames_rendered = 0
+        self.renderers_reopened = 0
+        self._reopened_at = -REOPEN_MIN_S
 
     # -- life --------------------------------------------------------------------------------
 
@@ -280,3 +291,30 @@ class EngineWorker:
             )
         except BaseException as exc:
             job.future.set_exception(exc)
+            if isinstance(exc, Exception) and not isinstance(
+                exc, InputError | NoScene | SceneChanged
+            ):
+                self._reopen(exc)
+
+    def _reopen(self, exc: Exception) -> None:
+        """Replace the active scene's renderer by a fresh one after the internal error `exc`
+        (REOPEN_MIN_S); the old one is closed. Where opening fails the old one stays."""
+        scene = self._scene
+        now = time.monotonic()
+        if scene is None or now - self._reopened_at < REOPEN_MIN_S:
+            return
+        self._reopened_at = now
+        try:
+            renderer = self._factory(scene.bundle)
+        except Exception:
+            log.exception("reopening the renderer of scene %s failed", scene.scene_id)
+            return
+        old, scene.renderer = scene.renderer, renderer
+        self.renderers_reopened += 1
+        log.warning(
+            "renderer of scene %s reopened after an internal error: %r", scene.scene_id, exc
+        )
+        try:
+            old.close()
+        except Exception:
+            log.exception("closing the failed renderer of scene %s", scene.scene_id)
