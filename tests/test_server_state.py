@@ -124,3 +124,70 @@ def test_a_stored_document_round_trips() -> None:
     doc = apply_ops(_doc(), [{"op": "mute", "id": "a"}], author="x")
     back = StateDoc.from_record(doc.to_record(), "s")
     assert back == doc
+
+
+def test_random_ops_give_a_new_document_or_an_edit_error_naming_the_op() -> None:
+    """Seeded random edits — every op kind and unknown ones, fields of every type (lists
+    and objects where ids go, NaN, huge numbers), lights added of every kind — on the
+    demo's state: each list of ops either gives a document one version later or raises an
+    EditError naming a field under `ops[...]` (nothing else: a list as a baked light's id
+    raised a TypeError, a 500 over REST), and the document edited stays as it was."""
+    import random
+
+    from andon.server.state import OPS
+
+    doc = StateDoc.initial(demo_state(1.0), "demo", 7)
+    before = doc.to_json()
+    rng = random.Random(5)
+    values: list[object] = [None, True, 0, -1, 2.5, 2**70, -1e300, float("nan"), float("inf")]
+    values += ["", "fairy", "lantern", "x" * 300, [], [1], [0.5, 0.5, 0.5], {}, {"a": 1}]
+    keys = ["op", "id", "light", "set", "tone", "sigma", "strength", "scale", "color", "time"]
+    keys += ["on", "state", "kind", "position", "intensity", "direction", "enabled", "ies"]
+    keys += ["shadows", "shell_radius", "transparency", "inner_angle", "outer_angle", "radius"]
+
+    def value(depth: int = 0) -> object:
+        r = rng.random()
+        if depth < 2 and r < 0.15:
+            return {rng.choice(keys): value(depth + 1) for _ in range(rng.randint(0, 4))}
+        if depth < 2 and r < 0.2:
+            return [value(depth + 1) for _ in range(rng.randint(0, 4))]
+        return rng.choice(values)
+
+    sane: list[dict[str, object]] = [
+        {"op": "update_light", "id": "fairy", "set": {"intensity": 3.0}},
+        {"op": "set_tone", "tone": [0.3, 0.3, 0.4]},
+        {"op": "set_glare", "sigma": 2.0},
+        {"op": "set_baked", "id": "lantern", "scale": 0.5},
+        {"op": "mute", "id": "downlight"},
+        {"op": "set_time", "time": 2.0},
+    ]
+
+    def op() -> dict[str, object]:
+        if rng.random() < 0.5:
+            return rng.choice(sane)
+        kind = rng.choice([*OPS, "bogus", None])
+        out: dict[str, object] = {"op": kind}
+        out.update({rng.choice(keys): value() for _ in range(rng.randint(0, 4))})
+        if kind == "update_light" and rng.random() < 0.7:
+            out["id"] = rng.choice(["fairy", "table-spot", "downlight"])
+            out["set"] = {rng.choice(keys[13:]): value() for _ in range(rng.randint(1, 3))}
+        if kind == "add_light" and rng.random() < 0.7:
+            light = {"id": f"n{rng.randint(0, 9)}", "kind": rng.choice(["point", "spot", "x"])}
+            light["position"] = rng.choice([[1, 1, 1], [0, 0], [float("nan")] * 3])
+            light.update({rng.choice(keys[13:]): value() for _ in range(rng.randint(0, 3))})
+            out["light"] = light
+        return out
+
+    outcomes = {"applied": 0, "refused": 0}
+    for _ in range(4000):
+        ops = [op() for _ in range(rng.randint(1, 3))]
+        try:
+            new = apply_ops(doc, ops, author="fuzz")
+        except EditError as exc:
+            assert exc.field is not None and exc.field.startswith(("ops", "state")), exc
+            outcomes["refused"] += 1
+        else:
+            assert new.version == doc.version + 1
+            outcomes["applied"] += 1
+    assert doc.to_json() == before
+    assert min(outcomes.values()) > 100, outcomes  # both outcomes were exercised

@@ -211,6 +211,14 @@ def _need(op: Mapping[str, Any], key: str, where: str) -> Any:
     return op[key]
 
 
+def _need_id(op: Mapping[str, Any], where: str) -> str:
+    """The op's `id`: a string (a list or object there names nothing and cannot be looked up)."""
+    value = _need(op, "id", where)
+    if not isinstance(value, str):
+        raise EditError("invalid", f"expected an id (a string), got {value!r}", _field(where, "id"))
+    return value
+
+
 def _light_index(lights: list[dict[str, Any]], light_id: Any, where: str) -> int:
     for i, light in enumerate(lights):
         if light["id"] == light_id:
@@ -304,7 +312,7 @@ def apply_ops(
                 data["glare"][k] = op[k]
                 touched.append(f"glare.{k}")
         elif kind == "set_baked":
-            bid = _need(op, "id", where)
+            bid = _need_id(op, where)
             if scene is not None and bid not in {b.id for b in scene.baked_lights}:
                 known = [b.id for b in scene.baked_lights]
                 raise EditError(
