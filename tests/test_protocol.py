@@ -92,6 +92,16 @@ def test_nan_position_is_refused_naming_the_field() -> None:
     assert "finite" in err.message
 
 
+def test_position_past_the_coordinate_bound_is_refused_naming_the_field() -> None:
+    """Finite but past ±1e7 m (float32 would overflow into a NaN frame far beyond)."""
+    err = _error(_frame_dict(pose={"position": [0, 1e300, 1], "quaternion": [1, 0, 0, 0]}))
+    assert err.code == p.BAD_POSE
+    assert err.field == "views[0].pose.position"
+    assert "within ±1e+07 m" in err.message
+    ok = _decode(_frame_dict(pose={"position": [1e4, 0, 1], "quaternion": [1, 0, 0, 0]}))
+    assert isinstance(ok, p.Frame)  # a scene 10 km out (DESIGN.md §4) streams
+
+
 def test_short_position_is_refused() -> None:
     err = _error(_frame_dict(pose={"position": [0, 1], "quaternion": [1, 0, 0, 0]}))
     assert err.field == "views[0].pose.position"

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -13,7 +14,7 @@ from andon.engine.bundle import load_bundle
 from andon.engine.errors import InputError
 from andon.engine.lighting import LightingState, parse_lighting_state
 from andon.engine.scene import parse_scene, scene_json_schema
-from tests.conftest import BundleMaker, linear_material, plane
+from tests.conftest import BundleMaker, box, linear_material, plane
 
 
 def scene_doc(**fields: Any) -> dict[str, Any]:
@@ -46,6 +47,14 @@ def test_minimal_scene_round_trips_through_json() -> None:
             "path escapes the scene folder",
         ),
         ({"surface": [{"mesh": "/etc/passwd", "material": "wall"}]}, "expected a path relative"),
+        (
+            {"surface": [{"mesh": "x" * 300 + ".ply", "material": "wall"}]},
+            "expected path parts of at most 255 bytes",
+        ),
+        (
+            {"cg_objects": [{"id": "c", "mesh": "c.ply", "placement": {"scale": 1e9}}]},
+            "placement.scale: Input should be less than or equal to 10000000",
+        ),
         ({"surface": []}, "surface: Tuple should have at least 1 item"),
         (
             {"cg_real_illuminance": [1.0, -2.0, 3.0]},
@@ -114,6 +123,11 @@ def state_doc(**light: Any) -> dict[str, Any]:
             "transparency: Input should be greater than or equal to 0",
         ),
         ({"position": [0, 0]}, "lights[0].point.position"),
+        # far beyond any room, float32 overflows and the frame would turn NaN
+        (
+            {"position": [1e300, 0, 1]},
+            "position[0]: Input should be less than or equal to 10000000 (got 1e+300)",
+        ),
         ({"radius": 0}, "radius: Input should be greater than or equal to 0.0001"),
         ({"direction": [0, 0, 0]}, "expected a non-zero direction"),
         (
@@ -207,6 +221,11 @@ def test_mesh_with_no_triangles_and_bad_indices(make_bundle: BundleMaker) -> Non
             [("p", np.array([[0, 0, 0], [np.nan, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))],
             "nan.ply",
         )
+    with pytest.raises(InputError, match=r"vertex 2 lies beyond ±1e\+07 m"):
+        mesh_from_parts(
+            [("p", np.array([[0, 0, 0], [1, 0, 0], [0, 1e300, 0]]), np.array([[0, 1, 2]]))],
+            "far.ply",
+        )
     with pytest.raises(InputError, match=r"all 1 are degenerate"):
         mesh_from_parts(
             [("p", np.array([[0, 0, 0], [1, 0, 0], [2, 0, 0]]), np.array([[0, 1, 2]]))], "line.ply"
@@ -295,3 +314,69 @@ def test_lightmap_shape_and_uv_count_checked(make_bundle: BundleMaker) -> None:
     (root / "lamp.npy").write_bytes(b"not numpy")
     with pytest.raises(InputError, match=r"not a readable \.npy array"):
         load_bundle(scene)
+
+
+def test_mangled_bundles_are_refused_with_input_errors(make_bundle: BundleMaker) -> None:
+    """Seeded mutations of a bundle — fields of scene.json removed or given values of
+    every type (NaN, 1e308, huge and escaping paths, lists, objects), mesh, lightmap and
+    uv bytes flipped, truncated or replaced — either load or raise InputError, nothing
+    else (a 300-character path raised OSError, a vertex at 1e308 OverflowError, a mangled
+    .npy header the tokenizer's TokenError)."""
+    import random
+    import shutil
+
+    v, f = plane(2.0)
+    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
+    scene = make_bundle(
+        {"floor.ply": (v, f)},
+        cg={"crate.ply": box((-0.2, -0.2, 0.0), (0.2, 0.2, 0.4))},
+        lightmap_uv="uv.npy",
+        baked_lights=[{"id": "lamp", "lightmap": "lamp.npy"}],
+    )
+    np.save(scene.parent / "uv.npy", uv)
+    np.save(scene.parent / "lamp.npy", np.ones((8, 8, 3), np.float32))
+    source = scene.parent
+    base = json.loads(scene.read_text())
+    rng = random.Random(9)
+    values: list[Any] = [None, True, 0, -1, 1e308, math.nan, math.inf, "", "../x", "/etc/x"]
+    values += ["x" * 300, "crate.ply", [], [1], [0, 0, 0], {}, {"a": 1}, 2**70]
+
+    def mutate(doc: Any) -> Any:
+        if isinstance(doc, dict) and doc:
+            doc, key = dict(doc), rng.choice(list(doc))
+            r = rng.random()
+            if r < 0.2:
+                del doc[key]
+            else:
+                doc[key] = mutate(doc[key]) if r < 0.6 else rng.choice(values)
+            return doc
+        if isinstance(doc, list) and doc:
+            doc, i = list(doc), rng.randrange(len(doc))
+            doc[i] = mutate(doc[i]) if rng.random() < 0.6 else rng.choice(values)
+            return doc
+        return rng.choice(values)
+
+    outcomes = {"loaded": 0, "refused": 0}
+    for k in range(150):
+        work = source.parent / f"mangled{k % 2}"
+        shutil.rmtree(work, ignore_errors=True)
+        shutil.copytree(source, work)
+        if rng.random() < 0.6:
+            doc = base
+            for _ in range(rng.randint(1, 3)):
+                doc = mutate(doc)
+            (work / "scene.json").write_text(json.dumps(doc))
+        else:
+            target = work / rng.choice(["floor.ply", "crate.ply", "uv.npy", "lamp.npy"])
+            data = bytearray(target.read_bytes())
+            for _ in range(rng.randint(1, 20)):
+                data[rng.randrange(len(data))] = rng.randrange(256)
+            if rng.random() < 0.3:
+                data = data[: rng.randrange(len(data) + 1)]
+            target.write_bytes(bytes(data))
+        try:
+            load_bundle(work / "scene.json")
+            outcomes["loaded"] += 1
+        except InputError:
+            outcomes["refused"] += 1
+    assert min(outcomes.values()) >= 5, outcomes  # both outcomes exercised

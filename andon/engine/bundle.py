@@ -132,8 +132,10 @@ def _load_array(path: Path, where: str) -> NDArray[np.float64]:
         raise InputError("file not found", where)
     try:
         arr = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as exc:
-        raise InputError(f"not a readable .npy array: {exc}", where) from None
+    except (
+        Exception
+    ) as exc:  # a mangled header raises the tokenizer's errors, a huge shape MemoryError
+        raise InputError(f"not a readable .npy array: {type(exc).__name__}: {exc}", where) from None
     if arr.dtype.kind != "f":
         raise InputError(f"expected a float16/float32/float64 array, got {arr.dtype}", where)
     out = np.asarray(arr, dtype=np.float64)

@@ -23,6 +23,12 @@ QUATERNION_NORM_TOLERANCE = 1e-3
 F64 = NDArray[np.float64]
 
 
+# The largest coordinate (m) a position may have: a thousand times the 10 km of the far
+# scene DESIGN.md §4 holds to. Camera-relative float32 keeps about 1 m there; far beyond,
+# float32 overflows (past 3.4e38) and every pixel a light or a view touches turns NaN.
+COORD_MAX = 1e7
+
+
 def _finite_vector(value: ArrayLike, n: int, what: str) -> F64:
     arr = np.asarray(value, dtype=np.float64)
     if arr.shape != (n,):
@@ -144,6 +150,11 @@ class Pose:
     def from_values(cls, position: ArrayLike, quaternion: ArrayLike, what: str = "pose") -> Pose:
         """Validate and build a pose (finite position, unit quaternion within tolerance)."""
         p = _finite_vector(position, 3, f"{what}.position")
+        if np.abs(p).max() > COORD_MAX:
+            raise InputError(
+                f"expected coordinates within ±{COORD_MAX:g} m, got {p.tolist()}",
+                f"{what}.position",
+            )
         q = normalize_quaternion(quaternion, f"{what}.quaternion")
         p.setflags(write=False)
         q.setflags(write=False)

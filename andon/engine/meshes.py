@@ -15,6 +15,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from andon.engine.errors import InputError
+from andon.engine.geometry import COORD_MAX
 
 log = logging.getLogger(__name__)
 
@@ -130,6 +131,12 @@ def mesh_from_parts(parts: list[tuple[str, np.ndarray, np.ndarray]], where: str)
         if not np.all(np.isfinite(v)):
             bad = int(np.argwhere(~np.isfinite(v))[0, 0])
             raise InputError(f"part {name!r}: vertex {bad} is not finite: {v[bad].tolist()}", where)
+        if len(v) and np.abs(v).max() > COORD_MAX:
+            far = int(np.argmax(np.abs(v).max(axis=1)))
+            raise InputError(
+                f"part {name!r}: vertex {far} lies beyond ±{COORD_MAX:g} m: {v[far].tolist()}",
+                where,
+            )
         if f.min() < 0 or f.max() >= len(v):
             raise InputError(
                 f"part {name!r}: face indices must lie in [0, {len(v) - 1}], "

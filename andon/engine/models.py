@@ -13,6 +13,7 @@ from typing import Annotated, TypeVar
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from andon.engine.errors import InputError
+from andon.engine.geometry import COORD_MAX
 
 
 class StrictModel(BaseModel):
@@ -21,8 +22,10 @@ class StrictModel(BaseModel):
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
 
 
-# JSON arrays of three numbers; tuples keep the models hashable and immutable.
-Vec3 = tuple[float, float, float]
+# JSON arrays of three numbers; tuples keep the models hashable and immutable. Positions,
+# directions and translations alike stay within ±COORD_MAX (geometry.py).
+Coordinate = Annotated[float, Field(ge=-COORD_MAX, le=COORD_MAX)]
+Vec3 = tuple[Coordinate, Coordinate, Coordinate]
 Quaternion = tuple[float, float, float, float]
 NonNegative = Annotated[float, Field(ge=0.0)]
 Rgb = tuple[NonNegative, NonNegative, NonNegative]

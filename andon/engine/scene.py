@@ -15,7 +15,7 @@ from typing import Annotated, Literal
 from pydantic import AfterValidator, Field, model_validator
 
 from andon.engine.errors import InputError
-from andon.engine.geometry import Intrinsics
+from andon.engine.geometry import COORD_MAX, Intrinsics
 from andon.engine.lighting import Light, LightingState
 from andon.engine.models import (
     Identifier,
@@ -34,6 +34,10 @@ from andon.engine.response import RgbResponse
 SCENE_FORMAT = "andon.scene/1"
 
 
+PATH_PART_MAX = 255
+PATH_MAX = 1024
+
+
 def _bundle_path(value: str) -> str:
     """A path inside the scene bundle: relative, '/'-separated, never leaving the bundle."""
     if not value or "\\" in value or "\x00" in value:
@@ -43,6 +47,11 @@ def _bundle_path(value: str) -> str:
         raise ValueError(f"expected a path relative to the scene folder, got {value!r}")
     if ".." in p.parts:
         raise ValueError(f"path escapes the scene folder: {value!r}")
+    # no file system holds longer names (the lookup itself would fail, not report absence)
+    if any(len(part.encode("utf-8")) > PATH_PART_MAX for part in p.parts):
+        raise ValueError(f"expected path parts of at most {PATH_PART_MAX} bytes, got {value!r}")
+    if len(value.encode("utf-8")) > PATH_MAX:
+        raise ValueError(f"expected a path of at most {PATH_MAX} bytes, got {len(value)} chars")
     return value
 
 
@@ -92,7 +101,7 @@ class Placement(StrictModel):
 
     position: Vec3 = (0.0, 0.0, 0.0)
     quaternion: UnitQuaternion = (1.0, 0.0, 0.0, 0.0)
-    scale: float = Field(default=1.0, gt=0.0)
+    scale: float = Field(default=1.0, gt=0.0, le=COORD_MAX)
 
 
 class CgObject(StrictModel):
