@@ -293,6 +293,16 @@ def test_multiplier_and_ballast_factor_scale_the_flux() -> None:
     assert p.total_lumens == pytest.approx(4 * math.pi * 20.0, rel=1e-12)
 
 
+def test_candela_past_the_engine_bound_is_refused() -> None:
+    """Each number finite, their product past 1e15 cd (float32 overflow in the engine:
+    frames turned NaN): refused naming the multiplier's line, as is an overflow to inf."""
+    with pytest.raises(IesError, match=r"reach 1e\+20 cd: expected at most 1e\+15 cd"):
+        parse_ies(_ies([0, 90, 180], [0], [[1e10, 1, 1]], multiplier=1e10))
+    with pytest.raises(IesError, match=r"reach inf cd"):
+        parse_ies(_ies([0, 90, 180], [0], [[1e300, 1, 1]], multiplier=1e300))
+    assert parse_ies(_ies([0, 90, 180], [0], [[1e9, 1, 1]])).max_candela == 1e9
+
+
 def test_cosine_distribution_gives_pi_i0() -> None:
     """I0·cos θ over 0–90° in 1° steps: the piecewise-linear interpolant's flux is within
     h²/12 (relative, h = 1° = 0.0175 rad) of π·I0."""

@@ -123,6 +123,9 @@ def state_doc(**light: Any) -> dict[str, Any]:
             "transparency: Input should be greater than or equal to 0",
         ),
         ({"position": [0, 0]}, "lights[0].point.position"),
+        # past them float32 overflows in the engine (a NaN frame)
+        ({"intensity": 1e20}, "intensity: Input should be less than or equal to 1000000000000000"),
+        ({"color": [1, 1e9, 1]}, "color[1]: Input should be less than or equal to 1000000 (got"),
         # far beyond any room, float32 overflows and the frame would turn NaN
         (
             {"position": [1e300, 0, 1]},

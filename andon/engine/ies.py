@@ -40,6 +40,7 @@ from typing import Any
 
 import numpy as np
 
+from andon.engine.models import INTENSITY_MAX
 from andon.engine.photometry import (
     F64,
     FEET_TO_METRES,
@@ -399,11 +400,21 @@ def _read_photometry(numbers: _Numbers, common: dict[str, Any]) -> Photometry:
         )
     scale_units = FEET_TO_METRES if units == 1 else 1.0
     applied = value2 if version in ("LM-63-1986", "LM-63-1991") else 1.0
+    with np.errstate(over="ignore"):
+        candela = raw.reshape(n_h, n_v) * (multiplier * ballast * applied)
+    if not np.all(candela <= INTENSITY_MAX):  # NaN too: each factor parsed finite
+        # far beyond any luminaire the engine's float32 overflows: frames would turn NaN
+        raise numbers.error(
+            f"candela values times the candela multiplier ({mult_tok}), ballast factor "
+            f"({ballast:g}) and ballast-lamp factor ({applied:g}) reach "
+            f"{float(np.nanmax(candela)):g} cd: expected at most {INTENSITY_MAX:g} cd",
+            at,
+        )
     return Photometry(
         photometric_type=kind,
         vertical_angles_deg=vertical,
         horizontal_angles_deg=horizontal,
-        candela=raw.reshape(n_h, n_v) * (multiplier * ballast * applied),
+        candela=candela,
         n_lamps=n_lamps,
         lumens_per_lamp=lumens,
         candela_multiplier=multiplier,

@@ -13,7 +13,9 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 
 from andon.engine.models import (
+    Gain,
     Identifier,
+    Intensity,
     NonNegative,
     Rgb,
     StrictModel,
@@ -38,7 +40,7 @@ def _unit_direction(v: Vec3) -> Vec3:
 class _LightBase(StrictModel):
     id: Identifier
     position: Vec3
-    intensity: NonNegative | None = Field(
+    intensity: Intensity | None = Field(
         default=100.0,
         description="Peak luminous intensity in cd. With an IES file, null means the file's "
         "own absolute candela values; a number rescales the distribution to that peak.",
@@ -116,7 +118,7 @@ Light = Annotated[PointLight | SpotLight | Emitter, Field(discriminator="kind")]
 class BakedLightState(StrictModel):
     """Live scale and colour of one baked light (its position is fixed by the bake)."""
 
-    scale: NonNegative = 1.0
+    scale: Gain = 1.0
     color: Rgb = (1.0, 1.0, 1.0)
 
 
@@ -124,7 +126,7 @@ class Glare(StrictModel):
     """Glare around emitters: Gaussian blur of the emitter layer added to the frame."""
 
     sigma: NonNegative = Field(default=1.0, description="Standard deviation in degrees.")
-    strength: NonNegative = 1.0
+    strength: Gain = 1.0
 
 
 class LightingState(StrictModel):

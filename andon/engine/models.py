@@ -28,7 +28,14 @@ Coordinate = Annotated[float, Field(ge=-COORD_MAX, le=COORD_MAX)]
 Vec3 = tuple[Coordinate, Coordinate, Coordinate]
 Quaternion = tuple[float, float, float, float]
 NonNegative = Annotated[float, Field(ge=0.0)]
-Rgb = tuple[NonNegative, NonNegative, NonNegative]
+# Bounds that keep every product the GPU forms in float32 (at most 3.4e38) finite: a peak
+# intensity of at most INTENSITY_MAX cd (a million times the brightest case DESIGN.md §4
+# holds to), colours, tones and other gains at most GAIN_MAX, so I·c / r_min² ≤ 1e29 lux.
+INTENSITY_MAX = 1e15
+GAIN_MAX = 1e6
+Gain = Annotated[float, Field(ge=0.0, le=GAIN_MAX)]
+Intensity = Annotated[float, Field(ge=0.0, le=INTENSITY_MAX)]
+Rgb = tuple[Gain, Gain, Gain]
 UnitRgb = tuple[
     Annotated[float, Field(ge=0.0, le=1.0)],
     Annotated[float, Field(ge=0.0, le=1.0)],
