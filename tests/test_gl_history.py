@@ -2,13 +2,13 @@
 there. The engine keeps a great deal between frames — shadow tiles in their places, lights'
 illuminance maps at unit gain, sums with differences added, parked maps of lights switched
 off, the lightmaps in the sum, lights on the moving path until they stop — so random walks
-of what operators do (move and dim lights, change colours, switch them, their shadows on
-and off, add and remove lights of every kind, emitters' transparency, glare, the baked
-lights' dimmers and keyframe time, tone, spot cones, the camera moving) run through one
-engine, and at intervals its settled frame is compared with that of a fresh engine settled
-on the same state: off by more than one code value only on the reference's edges (a shadow
-tile's texels depend on where in the atlas it lies), never in the interior. Every frame on
-the way must render."""
+of what operators do (move, aim and dim lights, change colours, switch them, their shadows
+on and off, add and remove lights of every kind, emitters' transparency, glare, the baked
+lights' dimmers and keyframe time, tone, spot cones) and of the views (the camera moving,
+one eye or two, another frame size) run through one engine, and at intervals its settled
+frame is compared with that of a fresh engine settled on the same state: off by more than
+one code value only on the reference's edges (a shadow tile's texels depend on where in
+the atlas it lies), never in the interior. Every frame on the way must render."""
 
 from __future__ import annotations
 
@@ -70,19 +70,23 @@ def gl() -> Iterator[GlContext]:
 
 
 @pytest.fixture(scope="module")
-def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Any, ReferenceRelighter, dict]:
-    """The demo (lightmaps at 96²), its reference, and both eyes at two poses of its path
-    at a quarter of the rig's resolution."""
+def demo(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> tuple[Any, ReferenceRelighter, dict[str, list[View]]]:
+    """The demo (lightmaps at 96²), its reference, and the views a walk moves between:
+    both eyes at two poses of its path at a quarter of the rig's resolution, one eye alone,
+    and both eyes at a third pose at 0.3 of it (another frame size)."""
     bundle = load_bundle(
         build_demo(tmp_path_factory.mktemp("demo") / "demo", lightmap_resolution=96)
     )
     ref = ReferenceRelighter(bundle)
     rig = bundle.scene.rig("hmd")
-    intr = rig.views[0].intrinsics.to_intrinsics().scaled(0.25)
-    views = {}
-    for t in (1.0, 1.5):
+    views: dict[str, list[View]] = {}
+    for name, t, scale in (("stereo", 1.0, 0.25), ("moved", 1.5, 0.25), ("larger", 2.0, 0.3)):
+        size = rig.views[0].intrinsics.to_intrinsics().scaled(scale)
         poses = view_poses(rig, path_pose(bundle.scene.camera_paths[0], t))
-        views[t] = [View(ref.capture(intr, p), intr, p) for p in poses]
+        views[name] = [View(ref.capture(size, p), size, p) for p in poses]
+    views["mono"] = views["stereo"][:1]
     return bundle, ref, views
 
 
@@ -197,17 +201,20 @@ def _edit(rng: np.random.Generator, state: LightingState, name: str) -> Lighting
     ids=["forward-a", "forward-b", "deferred", "live-scale-2"],
 )
 def test_a_settled_frame_does_not_depend_on_the_edits_before_it(
-    gl: GlContext, demo: tuple[Any, ReferenceRelighter, dict], seed: int, settings: GpuSettings
+    gl: GlContext,
+    demo: tuple[Any, ReferenceRelighter, dict[str, list[View]]],
+    seed: int,
+    settings: GpuSettings,
 ) -> None:
     bundle, ref, views = demo
     rng = np.random.default_rng(seed)
-    state, at, version = demo_state(1.0), 1.0, 0
+    state, at, version = demo_state(1.0), "stereo", 0
     with GlEngine(bundle, settings, context=gl) as engine:
         for step in range(24):
             name = EDITS[int(rng.integers(len(EDITS)))]
             state = _edit(rng, state, name)
-            if name == "camera":
-                at = 2.5 - at  # the other pose
+            if name == "camera":  # another pose, eye count or frame size
+                at = str(rng.choice([k for k in views if k != at]))
             # an edit stands one frame (a step of a drag), a few, or long enough to settle
             for _ in range(int(rng.choice([1, 1, 2, 3, 6]))):
                 version += 1
