@@ -446,14 +446,9 @@ def test_axial_ies_with_few_angles_is_compiled_in_and_agrees(
         assert engine.stats.variant["SLOT_IES"] == "3"
 
 
-def test_still_baked_lightmaps_fold_into_the_illuminance_map(
-    gl: GlContext, make_bundle: BundleMaker
-) -> None:
-    """Once its keyframe time is still, a baked light is read from the illuminance map's sum
-    (resampled at its texels) instead of its own lightmap; while its gains change (a
-    dimmer drag) the sum keeps its gains and the pass samples the lightmap times the
-    change, which joins the sum once the gains stand (by difference, or afresh when a gain
-    falls below a quarter): every frame agrees with the reference."""
+def _baked_plane(make_bundle: BundleMaker, lightmap: np.ndarray) -> Path:
+    """A 4 m floor whose two triangles map the whole lightmap atlas, with one baked light
+    ("lamp") whose lightmap is `lightmap` (h, w, 3) lux."""
     v, f = plane(4.0)
     uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
     scene = make_bundle(
@@ -462,11 +457,22 @@ def test_still_baked_lightmaps_fold_into_the_illuminance_map(
         baked_lights=[{"id": "lamp", "lightmap": "lamp.npy"}],
     )
     np.save(scene.parent / "uv.npy", uv)
+    np.save(scene.parent / "lamp.npy", lightmap.astype(np.float32))
+    return scene
+
+
+def test_still_baked_lightmaps_fold_into_the_illuminance_map(
+    gl: GlContext, make_bundle: BundleMaker
+) -> None:
+    """Once its keyframe time is still, a baked light is read from the illuminance map's sum
+    (resampled at its texels) instead of its own lightmap; while its gains change (a
+    dimmer drag) the sum keeps its gains and the pass samples the lightmap times the
+    change, which joins the sum once the gains stand (by difference, or afresh when a gain
+    falls below a quarter): every frame agrees with the reference."""
     yy, xx = np.mgrid[0:16, 0:16]
     # a bright spot on a smooth ramp: a curvature the resampling must keep
     lm = np.stack([xx * 3.0, yy * 2.0, 40.0 * np.exp(-((xx - 7) ** 2 + (yy - 9) ** 2) / 6.0)], -1)
-    np.save(scene.parent / "lamp.npy", lm.astype(np.float32))
-    bundle = load_bundle(scene)
+    bundle = load_bundle(_baked_plane(make_bundle, lm))
     ref = ReferenceRelighter(bundle)
     view = View(np.full((INTR.height, INTR.width, 3), 90, np.uint8), INTR, DOWN)
     state = LightingState(baked={"lamp": BakedLightState(scale=0.8, color=(1.0, 0.5, 0.9))})
@@ -495,17 +501,8 @@ def test_a_baked_light_at_scale_zero_joins_the_sum_and_leaves_it(
     """A baked light whose dimmer stands at zero while its keyframe time is still joins the
     sum at zero gain (it failed every frame: its peak was never recorded), then rises and
     falls to zero again: every frame agrees with the reference."""
-    v, f = plane(4.0)
-    uv = np.array([[[0, 0], [1, 0], [1, 1]], [[0, 0], [1, 1], [0, 1]]], dtype=np.float32)
-    scene = make_bundle(
-        {"floor.ply": (v, f)},
-        lightmap_uv="uv.npy",
-        baked_lights=[{"id": "lamp", "lightmap": "lamp.npy"}],
-    )
-    np.save(scene.parent / "uv.npy", uv)
     yy, xx = np.mgrid[0:16, 0:16]
-    np.save(scene.parent / "lamp.npy", np.stack([xx * 3.0, yy * 2.0, xx + yy], -1).astype("f4"))
-    bundle = load_bundle(scene)
+    bundle = load_bundle(_baked_plane(make_bundle, np.stack([xx * 3.0, yy * 2.0, xx + yy], -1)))
     ref = ReferenceRelighter(bundle)
     view = View(np.full((INTR.height, INTR.width, 3), 90, np.uint8), INTR, DOWN)
 
