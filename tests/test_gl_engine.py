@@ -127,12 +127,14 @@ def test_every_shader_variant_compiles(gl: GlContext) -> None:
         build_program(gl.ctx, "shell.glsl", dict(defines, FORWARD=True, **slots)).release()
         shell = dict(defines, FORWARD=True, GLARE_LAYER=True, **slots)
         build_program(gl.ctx, "shell.glsl", shell).release()
+        build_program(gl.ctx, "shell.glsl", dict(shell, MESH=True)).release()
         build_program(gl.ctx, "background.glsl", defines).release()
     build_program(
         gl.ctx, "relight.glsl", dict(base, N_LIGHTS=0, N_LIVE=0, N_CG=0, N_BAKED=0, N_CACHED=0)
     ).release()
     for name in ("gbuffer.glsl", "shell.glsl", "depth.glsl", "copy.glsl"):
         build_program(gl.ctx, name).release()
+    build_program(gl.ctx, "shell.glsl", {"MESH": True}).release()
     for levels in (1, 2, 3):
         for views in (1, 2):
             build_program(gl.ctx, "downsample.glsl", {"LEVELS": levels, "VIEWS": views}).release()
@@ -301,6 +303,55 @@ def test_emitter_shell_and_glare_agree(gl: GlContext, make_bundle: BundleMaker) 
             # σ = 1.83 px blurred on a half-resolution layer: the documented approximation
             for _, a, _ in results:
                 assert a.within_1 >= 0.99 and a.max_diff <= 6, a  # type: ignore[attr-defined]
+
+
+@pytest.mark.parametrize("forward", [True, False])
+def test_emitter_with_a_shell_mesh_agrees(
+    gl: GlContext, make_bundle: BundleMaker, forward: bool
+) -> None:
+    """An emitter whose shell is a mesh of the bundle (an octahedron and a box, scaled by
+    shell_radius about the light; a sphere beside them) is drawn as that mesh, lit from
+    inside with its interpolated vertex normals, hiding what lies behind it and feeding the
+    glare: the frame agrees with the reference (it was drawn as a sphere)."""
+    from andon.engine.meshes import write_ply
+
+    mats = [linear_material("m"), linear_material("bg"), linear_material("emitter", 0.02)]
+    scene = make_bundle({"floor.ply": plane(6.0)}, materials=mats)
+    octa = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+    faces = [[0, 2, 4], [2, 1, 4], [1, 3, 4], [3, 0, 4], [2, 0, 5], [1, 2, 5], [3, 1, 5], [0, 3, 5]]
+    write_ply(scene.parent / "octa.ply", octa, np.array(faces))
+    write_ply(scene.parent / "box.ply", *box((-1.0, -0.5, -0.7), (1.0, 0.5, 0.7)))
+    lights = (
+        Emitter(
+            id="o",
+            position=(0.15, 0.1, 0.8),
+            intensity=20.0,
+            shell_radius=0.25,
+            shell_mesh="octa.ply",
+            transparency=0.4,
+            shadows=False,
+        ),
+        Emitter(
+            id="b",
+            position=(-0.5, -0.3, 0.5),
+            intensity=8.0,
+            shell_radius=0.2,
+            shell_mesh="box.ply",
+            transparency=0.6,
+            shadows=False,
+        ),
+        Emitter(  # a sphere beside them
+            id="s",
+            position=(0.6, -0.5, 0.4),
+            intensity=5.0,
+            shell_radius=0.1,
+            shadows=False,
+        ),
+    )
+    for glare in (Glare(sigma=0.0, strength=0.0), Glare(sigma=1.5, strength=0.7)):
+        state = LightingState(lights=lights, glare=glare)
+        settings = GpuSettings(forward=forward, glare_max_sigma=30.0)
+        assert_agrees(run_both(gl, scene, state, settings=settings))
 
 
 @pytest.mark.parametrize("max_sigma", [30.0, 1.0])

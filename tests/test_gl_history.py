@@ -3,12 +3,13 @@ there. The engine keeps a great deal between frames — shadow tiles in their pl
 illuminance maps at unit gain, sums with differences added, parked maps of lights switched
 off, the lightmaps in the sum, lights on the moving path until they stop — so random walks
 of what operators do (move, aim and dim lights, change colours, switch them, their shadows
-on and off, add and remove lights of every kind, emitters' transparency, glare, the baked
-lights' dimmers and keyframe time, tone, spot cones) and of the views (the camera moving,
-one eye or two, another frame size) run through one engine, and at intervals its settled
-frame is compared with that of a fresh engine settled on the same state: off by more than
-one code value only on the reference's edges (a shadow tile's texels depend on where in
-the atlas it lies), never in the interior. Every frame on the way must render."""
+on and off, add and remove lights of every kind, emitters' transparency and shell meshes,
+glare, the baked lights' dimmers and keyframe time, tone, spot cones) and of the views (the
+camera moving, one eye or two, another frame size) run through one engine, and at
+intervals its settled frame is compared with that of a fresh engine settled on the same
+state: off by more than one code value only on the reference's edges (a shadow tile's
+texels depend on where in the atlas it lies), never in the interior. Every frame on the way
+must render."""
 
 from __future__ import annotations
 
@@ -45,6 +46,7 @@ EDITS = (
     "add",
     "remove",
     "transparency",
+    "shell",
     "cone",
     "aim",
     "radius",
@@ -151,6 +153,10 @@ def _edit(rng: np.random.Generator, state: LightingState, name: str) -> Lighting
         lights[i] = light.model_copy(update={"shadows": not light.shadows})
     elif name == "transparency" and isinstance(light, Emitter):
         lights[i] = light.model_copy(update={"transparency": float(rng.uniform(0.0, 1.0))})
+    elif name == "shell" and isinstance(light, Emitter):
+        # the demo's ball (a unit sphere of 1280 triangles) as the shell, or the exact sphere
+        mesh = None if light.shell_mesh else "meshes/ball.ply"
+        lights[i] = light.model_copy(update={"shell_mesh": mesh})
     elif name == "cone" and isinstance(light, SpotLight):
         lights[i] = light.model_copy(update={"outer_angle": float(rng.uniform(15.0, 60.0))})
     elif name == "aim":

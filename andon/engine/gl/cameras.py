@@ -176,28 +176,45 @@ def draw_shells(
     cam: Camera,
     slot_lights: Sequence[AnyLight],
     material_index: Callable[[str], int],
+    mesh_draw: Callable[[str], tuple[Any, Any]] | None = None,
 ) -> None:
-    """Draw the sphere of every emitter among `slot_lights` (its slot is its index)."""
+    """Draw the shell of every emitter among `slot_lights` (its slot is its index): the
+    sphere through `prog` and `vao` (shell.glsl), a shell mesh through the program and
+    vertex array `mesh_draw(relpath)` gives (its MESH variant)."""
     for slot, light in enumerate(slot_lights):
         if not isinstance(light, Emitter):
             continue
+        p, v = (prog, vao) if light.shell_mesh is None else _need(mesh_draw)(light.shell_mesh)
         centre = np.asarray(light.position, dtype=np.float64) - cam.origin
-        prog["u_sphere"].value = (*centre.astype(np.float32), light.shell_radius)
-        prog["u_clip_from_origin"].write(cam.clip_from_origin_f32)
-        prog["u_eye"].value = tuple(cam.eye_rel.astype(np.float32))
-        prog["u_forward"].value = tuple(cam.forward.astype(np.float32))
-        prog["u_depth"].value = (cam.near, cam.far)
-        if "u_material" in members(prog):
-            prog["u_material"].value = float(material_index(light.shell_material))
-            prog["u_slot"].value = float(slot)
-        vao.render()
+        p["u_sphere"].value = (*centre.astype(np.float32), light.shell_radius)
+        p["u_clip_from_origin"].write(cam.clip_from_origin_f32)
+        names = members(p)
+        if "u_eye" in names:  # the sphere's ray cast
+            p["u_eye"].value = tuple(cam.eye_rel.astype(np.float32))
+            p["u_forward"].value = tuple(cam.forward.astype(np.float32))
+            p["u_depth"].value = (cam.near, cam.far)
+        if "u_material" in names:
+            p["u_material"].value = float(material_index(light.shell_material))
+            p["u_slot"].value = float(slot)
+        v.render()
 
 
-def shell_rect(cam: Camera, slot_lights: Sequence[AnyLight]) -> Rect | None:
+def _need(mesh_draw: Callable[[str], tuple[Any, Any]] | None) -> Callable[[str], tuple[Any, Any]]:
+    if mesh_draw is None:
+        raise RuntimeError("a shell mesh to draw, but no program for shell meshes")
+    return mesh_draw
+
+
+def shell_rect(
+    cam: Camera,
+    slot_lights: Sequence[AnyLight],
+    box_of: Callable[[Emitter], tuple[NDArray[np.float64], NDArray[np.float64]]] | None = None,
+) -> Rect | None:
     """Pixel rectangle (x0, y0, x1, y1, exclusive ends, within the eye) that holds every
     shell pixel of this view, or None when no shell is in view: the projected corners of
-    the proxy cube, which encloses the sphere; the whole eye when a shell reaches behind
-    the camera. Framebuffer rows are image rows (geometry.gl_projection)."""
+    each shell's box grown by 1 % of its size — `box_of(light)`, its (lo, hi) about the light
+    at unit scale, by default the cube that encloses the sphere —; the whole eye when a shell
+    reaches behind the camera. Framebuffer rows are image rows (geometry.gl_projection)."""
     intr = cam.view.intrinsics
     w, h = intr.width, intr.height
     box: list[float] | None = None
@@ -205,8 +222,10 @@ def shell_rect(cam: Camera, slot_lights: Sequence[AnyLight]) -> Rect | None:
         if not isinstance(light, Emitter):
             continue
         centre = np.asarray(light.position, dtype=np.float64)
-        r = light.shell_radius * 1.01
-        corners = box_corners(centre - r, centre + r)
+        lo, hi = box_of(light) if box_of is not None else (-np.ones(3), np.ones(3))
+        pad = 0.01 * max(float(np.abs(lo).max()), float(np.abs(hi).max()))
+        r = light.shell_radius
+        corners = box_corners(centre + r * (lo - pad), centre + r * (hi + pad))
         c = cam.view.pose.to_camera(corners)
         if (c[:, 2] <= 1e-9).any():
             if (c[:, 2] <= 0).all():

@@ -53,6 +53,7 @@ from andon.engine.gl.scene_gpu import (
 from andon.engine.gl.settle import Stillness, advance
 from andon.engine.gl.shaders import build_program, members
 from andon.engine.gl.shadows import ShadowAtlas
+from andon.engine.gl.shell_meshes import ShellMeshes
 from andon.engine.glare import sigma_pixels
 from andon.engine.lighting import Emitter, LightingState, SpotLight
 from andon.engine.photometry import IES_ANGLE_TOLERANCE
@@ -235,12 +236,14 @@ class GlEngine:
         self.gpu = SceneGpu(self.ctx, bundle, self.settings)
         self.shadows = ShadowAtlas(self.ctx, self.gpu, self.settings, self.gl.copy_texture)
         self.glare = GlarePass(self.ctx, self.settings, self.gl.wait, self.gl.texture_barrier)
+        self.shell_meshes = ShellMeshes(self.ctx, bundle)
         self.forward = ForwardPath(
             self.ctx,
             self.gpu,
             self.scene.material_index,
             self.scene.material_index(self.scene.default_material),
             self.glare,
+            self.shell_meshes,
         )
         self._gbuffer_prog = build_program(self.ctx, "gbuffer.glsl")
         self._gbuffer_vao = self.ctx.vertex_array(
@@ -251,6 +254,9 @@ class GlEngine:
         self._shell_vao = self.ctx.vertex_array(
             self._shell_prog, [(self.gpu.cube, "3f", "in_corner")]
         )
+        # the G-buffer's shell meshes (made on first use): program, and arrays by mesh path
+        self._shell_mesh_prog: Any = None
+        self._shell_mesh_vaos: dict[str, Any] = {}
         self._relight: dict[tuple[Any, ...], tuple[Any, Any]] = {}
         self._relight_named: dict[str, tuple[Any, Any]] = {}
         self._last_target: dict[str, Any] | None = None
@@ -376,7 +382,9 @@ class GlEngine:
         kept = []
         for light in lights:
             pos = np.asarray(light.position, dtype=np.float64)
-            shell = light.shell_radius if isinstance(light, Emitter) else None
+            shell = None
+            if isinstance(light, Emitter):  # the nearest its shell comes to it
+                shell = light.shell_radius * self.shell_meshes.shape(light).inner
             peak = self._peak(light) * max(light.color)
             if light_bound_lux(pos, light.radius, peak, self.gpu.bbox, shell) < self._cull_lux:
                 continue
@@ -660,13 +668,19 @@ class GlEngine:
         stats.lights_used = len(lights)
         emitters = [x for x in lights if isinstance(x, Emitter)]
         shells = [x for x in state.lights if isinstance(x, Emitter) and x.enabled]
-        spheres = [
-            (np.asarray(e.position, dtype=np.float64), 1.01 * e.shell_radius) for e in shells
+        shapes = {e.id: self.shell_meshes.shape(e) for e in shells}
+        spheres = [  # about each light, holding its shell
+            (np.asarray(e.position, dtype=np.float64), 1.01 * e.shell_radius * shapes[e.id].outer)
+            for e in shells
         ]
         cameras = frame_cameras(
             views, origin, self.gpu.anchor, self.gpu.bbox, self.gpu.triangle_bounds, spheres
         )
-        footprints = [shell_rect(cam, shells) for cam in cameras]  # shells' pixels per view
+
+        def box_of(e: Emitter) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+            return shapes[e.id].lo, shapes[e.id].hi
+
+        footprints = [shell_rect(cam, shells, box_of) for cam in cameras]  # shells' pixels
         glare = state.glare.strength > 0 and any(fp is not None for fp in footprints)
         stats.glare = glare
         t = self._targets_for(n * w, h, glare)
@@ -734,7 +748,8 @@ class GlEngine:
                     live, self.gpu.anchor, self._peak, self._ies_band, self._cull_lux
                 )
             self.forward.hold(len(cameras))
-            programs = self.forward.programs(defines, masks)
+            meshes = any(e.shell_mesh is not None for e in shells)
+            programs = self.forward.programs(defines, masks, shell_meshes=meshes)
             # the pre-pass pays where fragments evaluate lights (a hidden one shaded costs
             # more than drawing the triangles twice); surfaces and CG objects that read only
             # the illuminance maps shade in one pass (GpuSettings.depth_prepass)
@@ -843,8 +858,24 @@ class GlEngine:
             geometry_uniforms(self._gbuffer_prog, cam)
             self._gbuffer_vao.render()
             draw_shells(
-                self._shell_prog, self._shell_vao, cam, slot_lights, self.scene.material_index
+                self._shell_prog,
+                self._shell_vao,
+                cam,
+                slot_lights,
+                self.scene.material_index,
+                self._gbuffer_shell_mesh,
             )
+
+    def _gbuffer_shell_mesh(self, relpath: str) -> tuple[Any, Any]:
+        """(program, vertex array) writing the G-buffer of the shell mesh `relpath`."""
+        if self._shell_mesh_prog is None:
+            self._shell_mesh_prog = build_program(self.ctx, "shell.glsl", {"MESH": True})
+        if relpath not in self._shell_mesh_vaos:
+            buf, _ = self.shell_meshes.buffer(relpath)
+            self._shell_mesh_vaos[relpath] = self.ctx.vertex_array(
+                self._shell_mesh_prog, [(buf, "3f 3f", "in_position", "in_normal")]
+            )
+        return self._shell_mesh_prog, self._shell_mesh_vaos[relpath]
 
     def _frame_uniforms(
         self,
@@ -974,6 +1005,11 @@ class GlEngine:
         self._relight_named.clear()
         self._shell_vao.release()
         self._shell_prog.release()
+        for vao in self._shell_mesh_vaos.values():
+            vao.release()
+        if self._shell_mesh_prog is not None:
+            self._shell_mesh_prog.release()
+        self.shell_meshes.release()
         self._gbuffer_vao.release()
         self._gbuffer_prog.release()
         self.forward.release()

@@ -41,6 +41,7 @@ from andon.engine.gl.glare_pass import GlarePass, Region
 from andon.engine.gl.reach import group_order
 from andon.engine.gl.scene_gpu import SceneGpu
 from andon.engine.gl.shaders import build_program, members
+from andon.engine.gl.shell_meshes import ShellMeshes
 
 Draw = tuple[Any, Any, int]  # program, vertex array, index of its run of triangles
 
@@ -62,6 +63,10 @@ class ForwardPrograms:
     background: tuple[Any, Any]
     # LIVE_REDUCED frames: the reduced-resolution ΔE program of each layer (1, 2) drawn
     live: dict[int, tuple[Any, Any]]
+    # frames with an emitter whose shell is a mesh: its program (shell.glsl's MESH variant)
+    # and the vertex array of each mesh, by its path in the bundle
+    shell_mesh: Any = None
+    shell_mesh_vao: Callable[[str], Any] | None = None
 
     def all(self) -> list[Any]:
         """Every program of the frame's passes."""
@@ -70,7 +75,14 @@ class ForwardPrograms:
             self.shell[0],
             self.background[0],
             *(p for p, _ in self.live.values()),
+            *([self.shell_mesh] if self.shell_mesh is not None else []),
         ]
+
+    def mesh_draw(self, relpath: str) -> tuple[Any, Any]:
+        """(program, vertex array) of the shell mesh `relpath` (cameras.draw_shells)."""
+        if self.shell_mesh is None or self.shell_mesh_vao is None:
+            raise RuntimeError("the frame's programs were made without shell meshes")
+        return self.shell_mesh, self.shell_mesh_vao(relpath)
 
 
 class ForwardPath:
@@ -84,9 +96,12 @@ class ForwardPath:
         material_index: Callable[[str], int],
         default_material: int,
         glare: GlarePass,
+        shells: ShellMeshes,
     ) -> None:
         self.ctx = ctx
         self.gpu = gpu
+        self.shells = shells
+        self._mesh_vaos: dict[tuple[Any, str], Any] = {}  # (program, mesh path) → array
         self.material_index = material_index
         self.default_material = default_material
         self.glare_pass = glare
@@ -133,13 +148,26 @@ class ForwardPath:
             self._cache[key] = (prog, vao)
         return self._cache[key]
 
+    def _mesh_vao(self, prog: Any, relpath: str) -> Any:
+        key = (prog, relpath)
+        if key not in self._mesh_vaos:
+            buf, _ = self.shells.buffer(relpath)
+            self._mesh_vaos[key] = self.ctx.vertex_array(
+                prog, [(buf, "3f 3f", "in_position", "in_normal")]
+            )
+        return self._mesh_vaos[key]
+
     def programs(
-        self, defines: dict[str, Any], masks: NDArray[np.int64] | None = None
+        self,
+        defines: dict[str, Any],
+        masks: NDArray[np.int64] | None = None,
+        shell_meshes: bool = False,
     ) -> ForwardPrograms:
         """The programs for a frame with the relight `defines` (engine.py); `masks`: the
         light mask of each surface triangle (reach.py), None for every light everywhere.
         LIVE_REDUCED in `defines`: the surfaces read the per-pixel lights' ΔE from the
-        reduced-resolution pass (`live_pass`), whose programs come with them."""
+        reduced-resolution pass (`live_pass`), whose programs come with them. With
+        `shell_meshes` (an emitter's shell is a mesh) the MESH shell program comes too."""
         base = {k: v for k, v in defines.items() if k not in ("N_VIEWS", "GLARE")}
         # in a glare frame the shells write the glare layer too
         glare = bool(defines.get("GLARE"))
@@ -151,11 +179,15 @@ class ForwardPath:
                 live[layer] = self._program(
                     "live.glsl", dict(per_pixel, LAYER=layer, LIVE_PASS=True)
                 )
+        shell = dict(per_pixel, FORWARD=True, GLARE_LAYER=glare)
+        mesh = self._program("shell.glsl", dict(shell, MESH=True))[0] if shell_meshes else None
         return ForwardPrograms(
             self._groups(base),
-            self._program("shell.glsl", dict(per_pixel, FORWARD=True, GLARE_LAYER=glare)),
+            self._program("shell.glsl", shell),
             self._background(base),
             live,
+            mesh,
+            (lambda relpath: self._mesh_vao(mesh, relpath)) if mesh is not None else None,
         )
 
     def _layer(self, run: int) -> int:
@@ -358,7 +390,7 @@ class ForwardPath:
         fbo.depth_mask = True
         for i, cam in enumerate(cameras):
             fbo.viewport = (i * w, 0, w, h)
-            draw_shells(*programs.shell, cam, slot_lights, self.material_index)
+            draw_shells(*programs.shell, cam, slot_lights, self.material_index, programs.mesh_draw)
 
     def _draw_groups(
         self,
@@ -446,6 +478,9 @@ class ForwardPath:
         )
 
     def release(self) -> None:
+        for vao in self._mesh_vaos.values():
+            vao.release()
+        self._mesh_vaos.clear()
         for prog, vao in self._cache.values():
             vao.release()
             prog.release()
