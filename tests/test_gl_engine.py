@@ -468,6 +468,40 @@ def test_ies_light_and_baked_lightmap_agree(
     assert_agrees(run_both(gl, scene, state))
 
 
+def test_an_ies_files_tilt_scales_the_light_as_the_luminaire_is_mounted(
+    gl: GlContext, make_bundle: BundleMaker, shared_data: Path
+) -> None:
+    """A file with TILT=INCLUDE (lamp output against the luminaire's tilt): the light is
+    scaled by its factor at the light's tilt, as ies2rad does in the bake — the reference's
+    illuminance is the distribution's times 0.9 aimed 45° from down and 0.75 aimed
+    sideways (the file's factors), and the GL frame agrees with it, per pixel and from the
+    illuminance map (the tilt was ignored by both)."""
+    import shutil
+
+    from andon.engine.geometry import photometric_frame
+
+    scene = make_bundle({"floor.ply": plane(6.0)})
+    shutil.copy(shared_data / "ies" / "photompy_tilt_include_v19.ies", scene.parent / "t.ies")
+    bundle = load_bundle(scene)
+    ref = ReferenceRelighter(bundle)
+    phot = bundle.photometry("t.ies")
+    pts = np.array([[0.4, -0.3, 0.0], [-0.2, 0.5, 0.0], [1.0, 0.2, 0.0]])
+    normals = np.tile([0.0, 0.0, 1.0], (3, 1))
+    for direction, factor in (((0, 0, -1), 1.0), ((1, 0, -1), 0.9), ((1, 0, 0), 0.75)):
+        light = PointLight(
+            id="t", position=(0.0, 0.0, 1.2), direction=direction, intensity=None, ies="t.ies"
+        )
+        lit = ref.light_illuminance(light, pts, normals, np.zeros(3), None)
+        d = pts - np.asarray(light.position)
+        dist = np.linalg.norm(d, axis=1)
+        local = (d / dist[:, None]) @ photometric_frame(light.direction, light.roll)
+        expected = phot.intensity_local(local) * (-d[:, 2] / dist) / dist**2 * factor
+        np.testing.assert_allclose(lit, expected, rtol=1e-12)
+        state = LightingState(lights=(light.model_copy(update={"shadows": False}),))
+        for settings in (GpuSettings(illum_map=False), GpuSettings(illum_map_resolution=256)):
+            assert_agrees(run_both(gl, scene, state, settings=settings), 0.99)
+
+
 def test_axial_ies_with_few_angles_is_compiled_in_and_agrees(
     gl: GlContext, make_bundle: BundleMaker
 ) -> None:

@@ -286,6 +286,8 @@ class ReferenceRelighter:
             else:
                 peak = float(phot.max_candela)
                 out = dist * (light.intensity / peak) if peak > 0 else np.zeros(len(directions))
+            # the lamp's output as the luminaire is mounted (LM-63 TILT; 1 without it)
+            out = out * phot.tilt_multiplier(photometric_frame(axis, light.roll))
         else:
             out = np.full(len(directions), float(light.intensity or 0.0))
         if isinstance(light, SpotLight):

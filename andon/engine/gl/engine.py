@@ -94,15 +94,17 @@ PARKED_MAX = 4
 def _slot_defines(
     lights: Sequence[AnyLight],
     shadow_slots: dict[str, Any],
-    ies_use: Callable[[str], tuple[str, str | None]],
+    ies_use: Callable[[str], IesUse],
 ) -> dict[str, str]:
-    """Each slot's light kind, shadow kind and IES use as shader defines (lights.glsl), and
-    the compiled-in curves of axially symmetric IES files with few polar angles;
-    `ies_use(file)`: that file's SLOT_IES code and curve (`_ies_kind`)."""
+    """Each slot's light kind, shadow kind and IES use as shader defines (lights.glsl), the
+    compiled-in curves of axially symmetric IES files with few polar angles, and the polar
+    range outside which a file read from its texture is dark; `ies_use(file)`: that file's
+    SLOT_IES code, curve and range (`_ies_kind`)."""
     if not lights:
         return {}
     kinds, shadows, moving, ies = [], [], [], []
     curves: dict[int, str] = {}
+    cuts: dict[int, str] = {}
     for i, light in enumerate(lights):
         slot = shadow_slots.get(light.id)
         kinds.append(str(int(KIND_CODE[light.kind])))
@@ -111,9 +113,11 @@ def _slot_defines(
         if light.ies is None:
             ies.append("0")
             continue
-        code, curve = ies_use(light.ies)
+        code, curve, cut = ies_use(light.ies)
         if curve is not None:
             curves[i] = curve
+        if cut is not None:
+            cuts[i] = cut
         ies.append(code)
     out = {
         "SLOT_KINDS": ", ".join(kinds),
@@ -129,15 +133,35 @@ def _slot_defines(
         for i in sorted(curves, reverse=True):
             chain = f"((i) == {i} ? IES_F{i}(t) : {chain})"
         out["IES_CURVE(i, t)"] = chain
+    if cuts:
+        for i, cut in cuts.items():
+            out[f"IES_C{i}(t)"] = cut
+        chain = "1.0"
+        for i in sorted(cuts, reverse=True):
+            chain = f"((i) == {i} ? IES_C{i}(t) : {chain})"
+        out["IES_CUT(i, t)"] = chain
     return out
 
 
-def _ies_kind(phot: Any) -> tuple[str, str | None]:
+# an IES file's SLOT_IES code, its compiled-in curve, and its texture's polar cut (GLSL)
+IesUse = tuple[str, str | None, str | None]
+
+
+def _ies_kind(phot: Any) -> IesUse:
     """An IES file's SLOT_IES code (lights.glsl: 1 a table, 2 axially symmetric, 3 the
-    same with its curve compiled in) and that curve's GLSL (`_ies_curve`) or None."""
+    same with its curve compiled in), that curve's GLSL (`_ies_curve`) or None, and for a
+    type C file read from its texture the GLSL of 1 inside its polar range and 0 outside
+    (`Photometry.intensity` is dark there: the texture's linear filtering would spread
+    the last measured angle's light over the next texel), else None."""
     axial = phot.photometric_type == "C" and phot.symmetry == "axial"
     curve = _ies_curve(phot) if axial else None
-    return ("3" if curve is not None else ("2" if axial else "1")), curve
+    code = "3" if curve is not None else ("2" if axial else "1")
+    cut = None
+    if curve is None and phot.photometric_type == "C":
+        theta = np.radians(np.asarray(phot.vertical_angles_deg, dtype=np.float64))
+        lo, hi = float(theta[0] - IES_ANGLE_TOLERANCE), float(theta[-1] + IES_ANGLE_TOLERANCE)
+        cut = f"(((t) >= {lo!r} && (t) <= {hi!r}) ? 1.0 : 0.0)"
+    return code, curve, cut
 
 
 def _ies_curve(phot: Any) -> str | None:
@@ -268,7 +292,7 @@ class GlEngine:
         # lights adding less than this anywhere are skipped (culling.py)
         self._cull_lux = negligible_below_lux(self.gpu.materials)
         self._ies_bands: dict[str, NDArray[np.float64]] = {}
-        self._ies_uses: dict[str, tuple[str, str | None]] = {}
+        self._ies_uses: dict[str, IesUse] = {}
         # f⁻¹(f(E estimate)) of each material, the real-illuminance estimate of shells
         e = np.asarray(self.scene.cg_real_illuminance, dtype=np.float64)[None]
         self._shell_e = [f.inverse(f.forward(e))[0] for f in self.gpu.materials]
@@ -391,7 +415,7 @@ class GlEngine:
             kept.append(light)
         return kept, len(lights) - len(kept)
 
-    def _ies_use(self, relpath: str) -> tuple[str, str | None]:
+    def _ies_use(self, relpath: str) -> IesUse:
         """`_ies_kind` of an IES file, found once (the frame's defines ask every frame)."""
         if relpath not in self._ies_uses:
             self._ies_uses[relpath] = _ies_kind(self.bundle.photometry(relpath))
@@ -408,9 +432,18 @@ class GlEngine:
         return self._ies_bands[relpath]
 
     def _peak(self, light: AnyLight) -> float:
-        if light.ies is not None and light.intensity is None:
-            return float(self.bundle.photometry(light.ies).max_candela)
-        return float(light.intensity or 0.0)
+        """The most candela the light sends anywhere (its tilt included)."""
+        return self._intensity_scale(light) * self._tilt(light)
+
+    def _tilt(self, light: AnyLight) -> float:
+        """The lamp's output as the luminaire is mounted: the IES file's TILT multiplier at
+        the light's orientation (1 without tilt data or an IES file). It depends only on
+        what the light's map key holds (direction, roll), so the maps hold it and the gain
+        does not."""
+        if light.ies is None:
+            return 1.0
+        frame = photometric_frame(light.direction, light.roll)
+        return self.bundle.photometry(light.ies).tilt_multiplier(frame)
 
     def _light_uniforms(
         self, lights: list[AnyLight], origin: NDArray[np.float64], slots: dict[str, Any]
@@ -420,7 +453,7 @@ class GlEngine:
             basis = photometric_frame(light.direction, light.roll)
             rel = np.asarray(light.position, dtype=np.float64) - origin
             layer = -1.0 if light.ies is None else float(self.gpu.ies_layer(light.ies))
-            scale = self._intensity_scale(light)
+            scale = self._intensity_scale(light) * self._tilt(light)
             cos_in = cos_out = cone = 0.0
             if isinstance(light, SpotLight):
                 cos_in = math.cos(math.radians(light.inner_angle))

@@ -134,6 +134,9 @@ float light_intensity(int i, vec3 dir) {
             vec2 uv = vec2((theta / 3.14159265358979 * (u_ies_size.x - 1.0) + 0.5) / u_ies_size.x,
                            psi / 6.28318530717959 + 0.5 / u_ies_size.y);
             intensity *= texture(u_ies, vec3(uv, layer)).r;
+#if defined IES_CUT
+            intensity *= IES_CUT(i, theta);  // dark outside the file's polar range, exactly
+#endif
         }
     }
 #endif
