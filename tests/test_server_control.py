@@ -237,6 +237,40 @@ def test_stale_edit_of_the_same_field_is_refused_others_merge(service: Running) 
             None,
             "",
         ),
+        # files a light names must be the bundle's own and load: refused at the edit, not
+        # failing every frame after it (a path out of the bundle was read from the disk)
+        (
+            [{"op": "update_light", "id": "key", "set": {"ies": "../../etc/passwd"}}],
+            422,
+            "invalid",
+            "state.lights[0].point.ies",
+            "path escapes the scene folder",
+        ),
+        (
+            [{"op": "update_light", "id": "key", "set": {"ies": "nope.ies"}}],
+            422,
+            "invalid",
+            "state: lights[0].ies",
+            "'nope.ies': file not found",
+        ),
+        (
+            [
+                {
+                    "op": "add_light",
+                    "light": {
+                        "kind": "emitter",
+                        "id": "glow",
+                        "position": [0, 0, 1],
+                        "shell_mesh": "floor.ply.missing.ply",
+                        "shell_material": "m",
+                    },
+                }
+            ],
+            422,
+            "invalid",
+            "state: lights[1].shell_mesh",
+            "mesh file not found",
+        ),
     ],
 )
 def test_bad_edits_are_refused_naming_the_field(

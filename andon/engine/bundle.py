@@ -12,6 +12,7 @@ from numpy.typing import NDArray
 
 from andon.engine.errors import InputError
 from andon.engine.geometry import quaternion_to_matrix
+from andon.engine.lighting import Emitter, LightingState
 from andon.engine.meshes import TriangleMesh, load_mesh
 from andon.engine.scene import Placement, Scene, load_scene
 
@@ -168,6 +169,29 @@ class SceneBundle:
 
             self._photometry[relpath] = load_ies(self.file(relpath))
         return self._photometry[relpath]
+
+    def check_files(self, state: LightingState, source: str = "lighting state") -> None:
+        """Raise InputError, naming the light's field, when a light of `state` names an IES
+        file or a shell mesh this bundle cannot load (missing, malformed)."""
+        for i, light in enumerate(state.lights):
+            named = [("ies", light.ies)]
+            if isinstance(light, Emitter):
+                named.append(("shell_mesh", light.shell_mesh))
+            for key, relpath in named:
+                if relpath is None:
+                    continue
+                try:
+                    if key == "ies":
+                        self.photometry(relpath)
+                    else:
+                        self.shell_mesh(relpath)
+                except InputError as exc:
+                    # the file as the state names it: `where` has its path on this disk
+                    line = getattr(exc, "line", None)
+                    at = f"{relpath!r}" + (f" line {line}" if line else "")
+                    raise InputError(
+                        f"{at}: {exc.message}", f"{source}: lights[{i}].{key}"
+                    ) from None
 
     def shell_mesh(self, relpath: str) -> TriangleMesh:
         """An emitter shell mesh of this bundle (cached), in its own frame."""

@@ -13,6 +13,7 @@ from typing import Annotated, Literal
 from pydantic import Field, field_validator, model_validator
 
 from andon.engine.models import (
+    BundlePath,
     Gain,
     Identifier,
     Intensity,
@@ -51,7 +52,7 @@ class _LightBase(StrictModel):
         ge=MIN_LIGHT_RADIUS,
         description="Physical radius in metres; illuminance uses max(d², radius²).",
     )
-    ies: str | None = Field(
+    ies: BundlePath | None = Field(
         default=None, description="IES LM-63 file of the scene bundle (photometric distribution)."
     )
     direction: Vec3 = Field(
@@ -107,7 +108,7 @@ class Emitter(_LightBase):
     kind: Literal["emitter"] = "emitter"
     transparency: float = Field(default=0.5, ge=0.0, le=1.0)
     shell_radius: float = Field(default=0.05, gt=0.0)
-    shell_mesh: str | None = None
+    shell_mesh: BundlePath | None = None
     shell_material: Identifier = "emitter"
     shadows: bool = True
 

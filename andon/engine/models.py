@@ -7,10 +7,10 @@ is reported with its JSON path instead of being carried into the renderer.
 from __future__ import annotations
 
 import json
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Annotated, TypeVar
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import AfterValidator, BaseModel, ConfigDict, Field, ValidationError
 
 from andon.engine.errors import InputError
 from andon.engine.geometry import COORD_MAX
@@ -20,6 +20,30 @@ class StrictModel(BaseModel):
     """Base of every format model: unknown fields and non-finite numbers are errors."""
 
     model_config = ConfigDict(extra="forbid", allow_inf_nan=False, frozen=True)
+
+
+PATH_PART_MAX = 255
+PATH_MAX = 1024
+
+
+def _bundle_path(value: str) -> str:
+    """A path inside the scene bundle: relative, '/'-separated, never leaving the bundle."""
+    if not value or "\\" in value or "\x00" in value:
+        raise ValueError(f"expected a relative '/'-separated path, got {value!r}")
+    p = PurePosixPath(value)
+    if p.is_absolute() or (p.parts and p.parts[0].endswith(":")):
+        raise ValueError(f"expected a path relative to the scene folder, got {value!r}")
+    if ".." in p.parts:
+        raise ValueError(f"path escapes the scene folder: {value!r}")
+    # no file system holds longer names (the lookup itself would fail, not report absence)
+    if any(len(part.encode("utf-8")) > PATH_PART_MAX for part in p.parts):
+        raise ValueError(f"expected path parts of at most {PATH_PART_MAX} bytes, got {value!r}")
+    if len(value.encode("utf-8")) > PATH_MAX:
+        raise ValueError(f"expected a path of at most {PATH_MAX} bytes, got {len(value)} chars")
+    return value
+
+
+BundlePath = Annotated[str, AfterValidator(_bundle_path)]
 
 
 # JSON arrays of three numbers; tuples keep the models hashable and immutable. Positions,

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from pathlib import Path, PurePosixPath
+from pathlib import Path
 from typing import Annotated, Literal
 
 from pydantic import AfterValidator, Field, model_validator
@@ -18,6 +18,7 @@ from andon.engine.errors import InputError
 from andon.engine.geometry import COORD_MAX, Intrinsics
 from andon.engine.lighting import Light, LightingState
 from andon.engine.models import (
+    BundlePath,
     Identifier,
     NonNegative,
     Quaternion,
@@ -32,30 +33,6 @@ from andon.engine.models import (
 from andon.engine.response import RgbResponse
 
 SCENE_FORMAT = "andon.scene/1"
-
-
-PATH_PART_MAX = 255
-PATH_MAX = 1024
-
-
-def _bundle_path(value: str) -> str:
-    """A path inside the scene bundle: relative, '/'-separated, never leaving the bundle."""
-    if not value or "\\" in value or "\x00" in value:
-        raise ValueError(f"expected a relative '/'-separated path, got {value!r}")
-    p = PurePosixPath(value)
-    if p.is_absolute() or (p.parts and p.parts[0].endswith(":")):
-        raise ValueError(f"expected a path relative to the scene folder, got {value!r}")
-    if ".." in p.parts:
-        raise ValueError(f"path escapes the scene folder: {value!r}")
-    # no file system holds longer names (the lookup itself would fail, not report absence)
-    if any(len(part.encode("utf-8")) > PATH_PART_MAX for part in p.parts):
-        raise ValueError(f"expected path parts of at most {PATH_PART_MAX} bytes, got {value!r}")
-    if len(value.encode("utf-8")) > PATH_MAX:
-        raise ValueError(f"expected a path of at most {PATH_MAX} bytes, got {len(value)} chars")
-    return value
-
-
-BundlePath = Annotated[str, AfterValidator(_bundle_path)]
 
 
 def _unit_quaternion(q: Quaternion) -> Quaternion:

@@ -247,6 +247,7 @@ class LiveState:
                 new = apply_ops(
                     doc, ops, author=author, base_version=base_version, scene=self.scene
                 )
+                await asyncio.to_thread(self._check_files, new.state, "state")
             except EditError as exc:
                 exc.current_version = doc.version
                 raise
@@ -254,6 +255,18 @@ class LiveState:
                 return new
             await self._lost_race()
         raise self._busy()
+
+    def _check_files(self, state: LightingState, source: str) -> None:
+        """EditError when a light of `state` names an IES file or shell mesh the active
+        scene's bundle cannot load: refused at the edit, not failing every frame after it
+        (off the event loop: a first check parses the file)."""
+        es = self.engine_scene
+        if es is None:
+            return
+        try:
+            es.bundle.check_files(state, source)
+        except InputError as exc:
+            raise EditError("invalid", exc.message, exc.where) from None
 
     def _busy(self) -> EditError:
         return EditError(
@@ -339,6 +352,7 @@ class LiveState:
                     self.scene.check_state(parsed, "state")
             except InputError as exc:
                 raise EditError("invalid", exc.message, exc.where) from None
+            await asyncio.to_thread(self._check_files, parsed, "state")
             record = {
                 "state": parsed.model_dump(mode="json"),
                 "mute": [],
@@ -406,6 +420,7 @@ class LiveState:
             goal = parse_lighting_state(target, f"preset {name}")
         except InputError as exc:
             raise EditError("invalid", exc.message, exc.where) from None
+        await asyncio.to_thread(self._check_files, goal, f"preset {name}")
         loop = asyncio.get_running_loop()
         async with self._lock:
             self._stop_fade()

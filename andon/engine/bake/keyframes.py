@@ -26,8 +26,15 @@ from typing import Literal
 from pydantic import Field, ValidationError, model_validator
 
 from andon.engine.errors import InputError
-from andon.engine.models import Identifier, NonNegative, Rgb, StrictModel, format_validation_error
-from andon.engine.scene import AreaLight, BakedLight, BundlePath, LightmapKeyframe, Placement
+from andon.engine.models import (
+    BundlePath,
+    Identifier,
+    NonNegative,
+    Rgb,
+    StrictModel,
+    format_validation_error,
+)
+from andon.engine.scene import AreaLight, BakedLight, LightmapKeyframe, Placement
 
 KEYFRAMES_FORMAT = "andon.bake-keyframes/1"
 
