@@ -529,6 +529,16 @@ def test_tilt_file_is_resolved_against_the_ies_folder(tmp_path: Path) -> None:
         parse_ies(text, "lum.ies")
     absolute = _ies([0, 90], [0], [[10, 5]], tilt=f"TILT={tmp_path / 'lamps' / 'mh.tlt'}")
     assert parse_ies(absolute, "abs.ies").tilt is not None
+    # confined to a bundle's folder (as SceneBundle loads them): inside it reads, a tilt
+    # file outside it — absolute or climbing out — is refused, not read
+    assert load_ies(tmp_path / "lum.ies", confine=tmp_path).tilt is not None
+    (tmp_path / "bundle").mkdir()
+    for spec in (f"{tmp_path / 'lamps' / 'mh.tlt'}", "../lamps/mh.tlt"):
+        (tmp_path / "bundle" / "lum.ies").write_text(
+            _ies([0, 90], [0], [[10, 5]], tilt=f"TILT={spec}")
+        )
+        with pytest.raises(IesError, match="outside the scene bundle"):
+            load_ies(tmp_path / "bundle" / "lum.ies", confine=tmp_path / "bundle")
 
 
 def test_tilt_data_validation() -> None:

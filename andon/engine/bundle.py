@@ -167,7 +167,8 @@ class SceneBundle:
         if relpath not in self._photometry:
             from andon.engine.photometry import load_ies
 
-            self._photometry[relpath] = load_ies(self.file(relpath))
+            # its TILT=<file> too must be the bundle's own
+            self._photometry[relpath] = load_ies(self.file(relpath), confine=self.root)
         return self._photometry[relpath]
 
     def check_files(self, state: LightingState, source: str = "lighting state") -> None:

@@ -148,8 +148,11 @@ class _Numbers:
         return self.lines.count(self.lines[index])
 
 
-def load_ies(path: str | os.PathLike[str]) -> Photometry:
-    """Read the IES LM-63 file at `path`; TILT=<file> resolves against its folder.
+def load_ies(
+    path: str | os.PathLike[str], confine: str | os.PathLike[str] | None = None
+) -> Photometry:
+    """Read the IES LM-63 file at `path`; TILT=<file> resolves against its folder and, with
+    `confine` (a scene bundle's folder), must lie inside that folder.
 
     Raises IesError (an InputError) if the file is missing, unreadable or malformed; its
     messages name the path as given.
@@ -164,19 +167,22 @@ def load_ies(path: str | os.PathLike[str]) -> Photometry:
         raise IesError("is a folder, not an IES file", source) from None
     except OSError as exc:
         raise IesError(f"cannot read the file: {exc.strerror or exc}", source) from None
-    return parse_ies(data, source, p.parent)
+    return parse_ies(data, source, p.parent, confine)
 
 
 def parse_ies(
     data: bytes | str,
     source: str = "<string>",
     base_dir: str | os.PathLike[str] | None = None,
+    confine: str | os.PathLike[str] | None = None,
 ) -> Photometry:
     """Parse IES LM-63 data.
 
     data: the file's bytes (decoded as Latin-1) or text.
     source: the name used in error messages and stored as `Photometry.source`.
     base_dir: folder against which TILT=<file> resolves; None refuses TILT=<file>.
+    confine: a folder TILT=<file> must lie inside (a scene bundle's: an uploaded file must
+    not read the server's other files), None for any.
     Raises IesError.
     """
     if isinstance(data, bytes):
@@ -214,7 +220,7 @@ def parse_ies(
     if spec == "INCLUDE":
         tilt = _read_tilt(numbers)
     elif spec != "NONE":
-        tilt = _read_tilt_file(spec, base_dir, f"{source} line {tilt_line}", tilt_line)
+        tilt = _read_tilt_file(spec, base_dir, f"{source} line {tilt_line}", tilt_line, confine)
 
     photometric_at = numbers.pos
     ballast_at = photometric_at + len(_PHOTOMETRIC_FIELDS)
@@ -293,10 +299,27 @@ def _read_tilt(numbers: _Numbers) -> TiltData:
 
 
 def _read_tilt_file(
-    spec: str, base_dir: str | os.PathLike[str] | None, where: str, line: int
+    spec: str,
+    base_dir: str | os.PathLike[str] | None,
+    where: str,
+    line: int,
+    confine: str | os.PathLike[str] | None = None,
 ) -> TiltData:
-    """Tilt data from TILT=<spec>, relative to base_dir unless absolute."""
+    """Tilt data from TILT=<spec>, relative to base_dir unless absolute (and inside
+    `confine` when given)."""
     target = Path(spec)
+    if confine is not None:
+        inside = base_dir is not None and not target.is_absolute()
+        if base_dir is not None and inside:
+            root = Path(confine).resolve()
+            inside = (Path(base_dir) / target).resolve().is_relative_to(root)
+        if not inside:
+            raise IesError(
+                f"TILT={spec} names a file outside the scene bundle: expected a path "
+                "relative to the IES file that stays inside the bundle",
+                where,
+                line,
+            )
     if not target.is_absolute():
         if base_dir is None:
             raise IesError(

@@ -639,11 +639,13 @@ def axial_ies_text(
     return "\r\n".join(lines) + "\r\n"
 
 
-def load_ies(path: str | os.PathLike[str]) -> Photometry:
+def load_ies(
+    path: str | os.PathLike[str], confine: str | os.PathLike[str] | None = None
+) -> Photometry:
     """Read an IES LM-63 file (see `andon.engine.ies.load_ies`); raises IesError."""
     from andon.engine import ies  # the parser imports this module, so import it on use
 
-    return ies.load_ies(path)
+    return ies.load_ies(path, confine)
 
 
 def parse_ies(
