@@ -126,20 +126,21 @@ def _slot_defines(
     }
     if "1" in moving:  # some slot's tiles are in the moving lights' texture (shadows.py)
         out["SLOT_SHADOW_MOVING"] = ", ".join(moving)
-    if curves:
-        for i, curve in curves.items():
-            out[f"IES_F{i}(t)"] = curve
-        chain = "0.0"
-        for i in sorted(curves, reverse=True):
-            chain = f"((i) == {i} ? IES_F{i}(t) : {chain})"
-        out["IES_CURVE(i, t)"] = chain
-    if cuts:
-        for i, cut in cuts.items():
-            out[f"IES_C{i}(t)"] = cut
-        chain = "1.0"
-        for i in sorted(cuts, reverse=True):
-            chain = f"((i) == {i} ? IES_C{i}(t) : {chain})"
-        out["IES_CUT(i, t)"] = chain
+    out.update(_per_slot_macro("IES_CURVE", "IES_F", curves, "0.0"))
+    out.update(_per_slot_macro("IES_CUT", "IES_C", cuts, "1.0"))
+    return out
+
+
+def _per_slot_macro(name: str, prefix: str, bodies: dict[int, str], rest: str) -> dict[str, str]:
+    """Defines of a macro `name(i, t)` that is slot i's `prefix<i>(t)` (from `bodies`, by
+    slot) and `rest` for the other slots; none when no slot has one."""
+    if not bodies:
+        return {}
+    out = {f"{prefix}{i}(t)": body for i, body in bodies.items()}
+    chain = rest
+    for i in sorted(bodies, reverse=True):
+        chain = f"((i) == {i} ? {prefix}{i}(t) : {chain})"
+    out[f"{name}(i, t)"] = chain
     return out
 
 
