@@ -3,6 +3,7 @@ files as arrays, with every reference checked before anything uses it."""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -133,9 +134,8 @@ def _load_array(path: Path, where: str) -> NDArray[np.float64]:
         raise InputError("file not found", where)
     try:
         arr = np.load(path, allow_pickle=False)
-    except (
-        Exception
-    ) as exc:  # a mangled header raises the tokenizer's errors, a huge shape MemoryError
+    # any type: a mangled header raises the tokenizer's errors, a huge shape MemoryError
+    except Exception as exc:
         raise InputError(f"not a readable .npy array: {type(exc).__name__}: {exc}", where) from None
     if arr.dtype.kind != "f":
         raise InputError(f"expected a float16/float32/float64 array, got {arr.dtype}", where)
@@ -175,17 +175,16 @@ class SceneBundle:
         """Raise InputError, naming the light's field, when a light of `state` names an IES
         file or a shell mesh this bundle cannot load (missing, malformed)."""
         for i, light in enumerate(state.lights):
-            named = [("ies", light.ies)]
+            named: list[tuple[str, str | None, Callable[[str], object]]] = [
+                ("ies", light.ies, self.photometry)
+            ]
             if isinstance(light, Emitter):
-                named.append(("shell_mesh", light.shell_mesh))
-            for key, relpath in named:
+                named.append(("shell_mesh", light.shell_mesh, self.shell_mesh))
+            for key, relpath, load in named:
                 if relpath is None:
                     continue
                 try:
-                    if key == "ies":
-                        self.photometry(relpath)
-                    else:
-                        self.shell_mesh(relpath)
+                    load(relpath)
                 except InputError as exc:
                     # the file as the state names it: `where` has its path on this disk
                     line = getattr(exc, "line", None)

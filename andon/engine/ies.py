@@ -308,18 +308,17 @@ def _read_tilt_file(
     """Tilt data from TILT=<spec>, relative to base_dir unless absolute (and inside
     `confine` when given)."""
     target = Path(spec)
-    if confine is not None:
-        inside = base_dir is not None and not target.is_absolute()
-        if base_dir is not None and inside:
-            root = Path(confine).resolve()
-            inside = (Path(base_dir) / target).resolve().is_relative_to(root)
-        if not inside:
-            raise IesError(
-                f"TILT={spec} names a file outside the scene bundle: expected a path "
-                "relative to the IES file that stays inside the bundle",
-                where,
-                line,
-            )
+    if confine is not None and (
+        base_dir is None
+        or target.is_absolute()
+        or not (Path(base_dir) / target).resolve().is_relative_to(Path(confine).resolve())
+    ):
+        raise IesError(
+            f"TILT={spec} names a file outside the scene bundle: expected a path "
+            "relative to the IES file that stays inside the bundle",
+            where,
+            line,
+        )
     if not target.is_absolute():
         if base_dir is None:
             raise IesError(

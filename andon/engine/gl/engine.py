@@ -279,9 +279,7 @@ class GlEngine:
         self._shell_vao = self.ctx.vertex_array(
             self._shell_prog, [(self.gpu.cube, "3f", "in_corner")]
         )
-        # the G-buffer's shell meshes (made on first use): program, and arrays by mesh path
-        self._shell_mesh_prog: Any = None
-        self._shell_mesh_vaos: dict[str, Any] = {}
+        self._shell_mesh_prog: Any = None  # the G-buffer's shell meshes (made on first use)
         self._relight: dict[tuple[Any, ...], tuple[Any, Any]] = {}
         self._relight_named: dict[str, tuple[Any, Any]] = {}
         self._last_target: dict[str, Any] | None = None
@@ -443,8 +441,10 @@ class GlEngine:
         does not."""
         if light.ies is None:
             return 1.0
-        frame = photometric_frame(light.direction, light.roll)
-        return self.bundle.photometry(light.ies).tilt_multiplier(frame)
+        phot = self.bundle.photometry(light.ies)
+        if phot.tilt is None:  # most files: no orientation to work out every frame
+            return 1.0
+        return phot.tilt_multiplier(photometric_frame(light.direction, light.roll))
 
     def _light_uniforms(
         self, lights: list[AnyLight], origin: NDArray[np.float64], slots: dict[str, Any]
@@ -904,12 +904,7 @@ class GlEngine:
         """(program, vertex array) writing the G-buffer of the shell mesh `relpath`."""
         if self._shell_mesh_prog is None:
             self._shell_mesh_prog = build_program(self.ctx, "shell.glsl", {"MESH": True})
-        if relpath not in self._shell_mesh_vaos:
-            buf, _ = self.shell_meshes.buffer(relpath)
-            self._shell_mesh_vaos[relpath] = self.ctx.vertex_array(
-                self._shell_mesh_prog, [(buf, "3f 3f", "in_position", "in_normal")]
-            )
-        return self._shell_mesh_prog, self._shell_mesh_vaos[relpath]
+        return self._shell_mesh_prog, self.shell_meshes.vertex_array(self._shell_mesh_prog, relpath)
 
     def _frame_uniforms(
         self,
@@ -1039,11 +1034,9 @@ class GlEngine:
         self._relight_named.clear()
         self._shell_vao.release()
         self._shell_prog.release()
-        for vao in self._shell_mesh_vaos.values():
-            vao.release()
+        self.shell_meshes.release()  # its vertex arrays feed this and the forward programs
         if self._shell_mesh_prog is not None:
             self._shell_mesh_prog.release()
-        self.shell_meshes.release()
         self._gbuffer_vao.release()
         self._gbuffer_prog.release()
         self.forward.release()

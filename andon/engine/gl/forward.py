@@ -101,7 +101,6 @@ class ForwardPath:
         self.ctx = ctx
         self.gpu = gpu
         self.shells = shells
-        self._mesh_vaos: dict[tuple[Any, str], Any] = {}  # (program, mesh path) → array
         self.material_index = material_index
         self.default_material = default_material
         self.glare_pass = glare
@@ -148,15 +147,6 @@ class ForwardPath:
             self._cache[key] = (prog, vao)
         return self._cache[key]
 
-    def _mesh_vao(self, prog: Any, relpath: str) -> Any:
-        key = (prog, relpath)
-        if key not in self._mesh_vaos:
-            buf, _ = self.shells.buffer(relpath)
-            self._mesh_vaos[key] = self.ctx.vertex_array(
-                prog, [(buf, "3f 3f", "in_position", "in_normal")]
-            )
-        return self._mesh_vaos[key]
-
     def programs(
         self,
         defines: dict[str, Any],
@@ -187,7 +177,7 @@ class ForwardPath:
             self._background(base),
             live,
             mesh,
-            (lambda relpath: self._mesh_vao(mesh, relpath)) if mesh is not None else None,
+            (lambda relpath: self.shells.vertex_array(mesh, relpath)) if mesh is not None else None,
         )
 
     def _layer(self, run: int) -> int:
@@ -478,9 +468,6 @@ class ForwardPath:
         )
 
     def release(self) -> None:
-        for vao in self._mesh_vaos.values():
-            vao.release()
-        self._mesh_vaos.clear()
         for prog, vao in self._cache.values():
             vao.release()
             prog.release()

@@ -32,14 +32,15 @@ SPHERE = ShellShape(-np.ones(3), np.ones(3), 1.0, 1.0)
 
 
 class ShellMeshes:
-    """The shell meshes of one bundle, loaded and uploaded on first use (GL thread);
-    `release()` frees their buffers."""
+    """The shell meshes of one bundle, loaded and uploaded on first use (GL thread), with
+    the vertex arrays that feed them to programs; `release()` frees both."""
 
     def __init__(self, ctx: Any, bundle: SceneBundle) -> None:
         self.ctx = ctx
         self.bundle = bundle
         self._shapes: dict[str, ShellShape] = {}
         self._buffers: dict[str, tuple[Any, int]] = {}
+        self._arrays: dict[tuple[Any, str], Any] = {}  # (program, mesh path) → vertex array
 
     def shape(self, light: Emitter) -> ShellShape:
         """The shape of `light`'s shell: its mesh's (InputError when the bundle cannot load
@@ -71,7 +72,21 @@ class ShellMeshes:
             self._buffers[relpath] = (buf, len(rows))
         return self._buffers[relpath]
 
+    def vertex_array(self, prog: Any, relpath: str) -> Any:
+        """The vertex array feeding `prog` (shell.glsl's MESH variant) the mesh `relpath`."""
+        key = (prog, relpath)
+        if key not in self._arrays:
+            buf, _ = self.buffer(relpath)
+            self._arrays[key] = self.ctx.vertex_array(
+                prog, [(buf, "3f 3f", "in_position", "in_normal")]
+            )
+        return self._arrays[key]
+
     def release(self) -> None:
+        """Free the vertex arrays and buffers (before the programs they feed are freed)."""
+        for vao in self._arrays.values():
+            vao.release()
+        self._arrays.clear()
         for buf, _ in self._buffers.values():
             buf.release()
         self._buffers.clear()
